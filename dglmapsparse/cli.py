@@ -1,0 +1,48 @@
+"""The ``dglmapsparse`` command: one subcommand per pipeline stage."""
+
+import argparse
+import logging
+import sys
+
+from .io_utils import InputError
+
+# name -> (module, help); modules expose add_arguments(parser) and run(args)
+COMMANDS = {
+    "inspect": ("kapture_io", "summarize a kapture map (and localized queries) as the graph builder reads it"),
+    "triangulate": ("triangulate", "build a kapture map with kapture-localization's mapping pipeline (COLMAP)"),
+    "localize-reference": ("localize_reference", "localize queries with kapture-localization's COLMAP pipeline"),
+    "graph": ("graph", "build the point/keypoint/image heterograph of a kapture map"),
+    "sample": ("sampler", "print the four-hop subgraph of one map image"),
+}
+
+
+def build_parser():
+    parser = argparse.ArgumentParser(prog="dglmapsparse", description=__doc__)
+    parser.add_argument("-v", "--verbose", action="store_true", help="log progress")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    import importlib
+
+    for name, (module, help_text) in COMMANDS.items():
+        mod = importlib.import_module(f".{module}", __package__)
+        p = sub.add_parser(name, help=help_text, description=(mod.__doc__ or help_text).strip())
+        mod.add_arguments(p)
+        p.set_defaults(run=getattr(mod, "run"))
+    return parser
+
+
+def main(argv=None):
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    try:
+        args.run(args)
+    except InputError as e:
+        print(f"dglmapsparse {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except RuntimeError as e:
+        print(f"dglmapsparse {args.command}: failed: {e}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,229 @@
+"""The map graph of the paper's Sec. 3.1 as a DGL heterograph, and its save/load.
+
+Nodes: ``point`` (3D points), ``keypoint`` (one per observation of a point, carrying its
+descriptor: #V_k = #E_v = #E_c as in the paper's appendix), ``image`` (map images).
+Edges: ``visibility`` keypoint->point, ``knn`` point->point (each point's k nearest other
+points, plus one self-loop per point for the GAT layer: the edges with src == dst),
+``containing`` image->keypoint, and the reverse types ``rev_visibility`` and
+``rev_containing`` that the per-image sampler walks.
+
+Query-side data (localized queries' 2D-3D matches) never enters the heterograph: it is kept in
+``queries_<name>.npz`` beside it, and only its per-point summary ``n_query_obs_<name>`` (a
+label source) is attached to the points.
+"""
+
+import argparse
+import json
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Dict, Optional
+
+import numpy as np
+
+from .io_utils import InputError, atomic_dir
+
+logger = logging.getLogger(__name__)
+
+VISIBILITY = ("keypoint", "visibility", "point")
+REV_VISIBILITY = ("point", "rev_visibility", "keypoint")
+KNN = ("point", "knn", "point")
+CONTAINING = ("image", "containing", "keypoint")
+REV_CONTAINING = ("keypoint", "rev_containing", "image")
+SPLITS = ("train", "val", "test")
+GRAPH_FILE, META_FILE = "graph.bin", "meta.json"
+
+
+@dataclass
+class GraphConfig:
+    k: int = 9  # kNN neighbours per point (paper: 9)
+    descriptor_dtype: str = "float16"
+
+
+def knn_edges(xyz: np.ndarray, k: int):
+    """(src, dst) of each point's min(k, N-1) nearest *other* points, by a scipy KD-tree."""
+    from scipy.spatial import cKDTree
+
+    n = len(xyz)
+    k_eff = min(k, n - 1)
+    if k_eff <= 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    _, idx = cKDTree(xyz).query(xyz, k=k_eff + 1)
+    idx = idx.reshape(n, k_eff + 1)
+    # Usually column 0 is the point itself; with duplicated positions it can be elsewhere,
+    # or absent (then the farthest of the k+1 is dropped instead).
+    is_self = idx == np.arange(n)[:, None]
+    is_self[~is_self.any(axis=1), -1] = True
+    neighbours = idx[~is_self].reshape(n, k_eff)
+    return neighbours.ravel().astype(np.int64), np.repeat(np.arange(n, dtype=np.int64), k_eff)
+
+
+def parse_splits(specs, sensor_ids, session_names):
+    """``SENSOR_OR_SESSION=SPLIT`` strings -> a function of the image set giving split ids."""
+    rules = []
+    for spec in specs or []:
+        key, _, split = spec.partition("=")
+        if split not in SPLITS:
+            raise InputError(spec, f"split must be one of {SPLITS}")
+        if key in sensor_ids:
+            rules.append(("sensor", sensor_ids.index(key), SPLITS.index(split)))
+        elif key in session_names:
+            rules.append(("session", session_names.index(key), SPLITS.index(split)))
+        else:
+            raise InputError(spec, f"{key!r} is neither a camera ({sensor_ids}) nor a session ({session_names})")
+    return rules
+
+
+def build_graph(kmap, queries: Optional[Dict[str, object]] = None, conf: Optional[GraphConfig] = None, splits=None):
+    """DGL heterograph and metadata from a ``kapture_io.KaptureMap`` (+ localized queries)."""
+    import dgl
+    import torch
+
+    conf = conf or GraphConfig()
+    obs, images = kmap.obs, kmap.images
+    n_p, n_k, n_m = len(kmap.points_xyz), len(obs.point), len(images.names)
+    kp = np.arange(n_k, dtype=np.int64)
+    knn_src, knn_dst = knn_edges(kmap.points_xyz, conf.k)
+    loops = np.arange(n_p, dtype=np.int64)
+    knn_src, knn_dst = np.r_[knn_src, loops], np.r_[knn_dst, loops]
+    t = torch.from_numpy
+    g = dgl.heterograph(
+        {
+            VISIBILITY: (t(kp), t(obs.point)),
+            REV_VISIBILITY: (t(obs.point), t(kp)),
+            KNN: (t(knn_src), t(knn_dst)),
+            CONTAINING: (t(obs.image), t(kp)),
+            REV_CONTAINING: (t(kp), t(obs.image)),
+        },
+        num_nodes_dict={"point": n_p, "keypoint": n_k, "image": n_m},
+        idtype=torch.int64,
+    )
+
+    g.nodes["keypoint"].data["desc"] = t(np.ascontiguousarray(obs.desc))
+    g.nodes["keypoint"].data["xy"] = t(obs.xy)
+    g.nodes["keypoint"].data["image"] = t(obs.image)
+    g.nodes["keypoint"].data["kp_index"] = t(obs.keypoint)
+
+    g.nodes["point"].data["xyz"] = t(kmap.points_xyz)
+    g.nodes["point"].data["n_obs"] = t(np.bincount(obs.point, minlength=n_p).astype(np.int64))
+
+    split = np.zeros(n_m, dtype=np.int64)
+    for field, value, split_id in parse_splits(splits, images.sensor_ids, images.session_names):
+        split[getattr(images, field) == value] = split_id
+    g.nodes["image"].data["sensor"] = t(images.sensor)
+    g.nodes["image"].data["timestamp"] = t(images.timestamp)
+    g.nodes["image"].data["session"] = t(images.session)
+    g.nodes["image"].data["split"] = t(split)
+    g.nodes["image"].data["center"] = t(images.center)
+    g.nodes["image"].data["n_kpts_file"] = t(images.n_keypoints)
+
+    meta = {
+        "format": "dglmapsparse-graph/1",
+        "map": kmap.path,
+        "k": conf.k,
+        "keypoints_type": kmap.keypoints_type,
+        "descriptors_type": kmap.descriptors_type,
+        "descriptor_source_dtype": kmap.descriptor_source_dtype,
+        "descriptor_dtype": conf.descriptor_dtype,
+        "image_names": images.names,
+        "sensor_ids": images.sensor_ids,
+        "session_names": images.session_names,
+        "splits": list(SPLITS),
+        "split_rules": list(splits or []),
+        "queries": {},
+    }
+    query_arrays = {}
+    for name, q in (queries or {}).items():
+        # Distinct query images per point: what K-Cover on the query side counts.
+        pairs = np.unique(np.stack([q.obs.point, q.obs.image], axis=1), axis=0)
+        g.nodes["point"].data[f"n_query_obs_{name}"] = t(np.bincount(pairs[:, 0], minlength=n_p).astype(np.int64))
+        meta["queries"][name] = {"path": q.path, "n_images": len(q.images.names), "n_matches": int(len(q.obs.point))}
+        query_arrays[name] = dict(
+            image_names=np.array(q.images.names), point=q.obs.point, image=q.obs.image, keypoint=q.obs.keypoint,
+            xy=q.obs.xy, sensor=q.images.sensor, timestamp=q.images.timestamp, center=q.images.center,
+        )
+    return g, meta, query_arrays
+
+
+def save_graph(out, g, meta, query_arrays=None):
+    import dgl
+
+    with atomic_dir(out) as tmp:
+        dgl.save_graphs(str(tmp / GRAPH_FILE), [g])
+        for name, arrays in (query_arrays or {}).items():
+            np.savez(tmp / f"queries_{name}.npz", **arrays)
+        (tmp / META_FILE).write_text(json.dumps(meta, indent=1))
+
+
+def load_graph(graph_dir):
+    """(heterograph, metadata) saved by ``save_graph``."""
+    import dgl
+
+    graph_dir = Path(graph_dir)
+    if not (graph_dir / GRAPH_FILE).is_file() or not (graph_dir / META_FILE).is_file():
+        raise InputError(graph_dir, f"not a graph folder (needs {GRAPH_FILE} and {META_FILE})")
+    graphs, _ = dgl.load_graphs(str(graph_dir / GRAPH_FILE))
+    return graphs[0], json.loads((graph_dir / META_FILE).read_text())
+
+
+def load_query_arrays(graph_dir, name):
+    path = Path(graph_dir) / f"queries_{name}.npz"
+    if not path.is_file():
+        raise InputError(path, "no such localized query set in this graph")
+    with np.load(path) as z:
+        return {k: z[k] for k in z.files}
+
+
+def describe(g):
+    lines = [f"  {nt:9s} nodes: {g.num_nodes(nt)}" for nt in g.ntypes]
+    lines += [f"  {et[1]:15s} edges ({et[0]}->{et[2]}): {g.num_edges(et)}" for et in g.canonical_etypes]
+    return "\n".join(lines)
+
+
+def main(map_path, out, queries=None, conf: Optional[GraphConfig] = None, splits=None, keypoints_type=None):
+    """Read the kapture map (+ named localized query kaptures), build and save the graph."""
+    from . import kapture_io
+
+    conf = conf or GraphConfig()
+    kmap = kapture_io.load_map(map_path, keypoints_type, conf.descriptor_dtype)
+    loaded = {
+        name: kapture_io.load_localized_queries(path, len(kmap.points_xyz), kmap.keypoints_type, conf.descriptor_dtype)
+        for name, path in (queries or {}).items()
+    }
+    g, meta, query_arrays = build_graph(kmap, loaded, conf, splits)
+    save_graph(out, g, meta, query_arrays)
+    print(f"{out}: graph of {map_path}\n{describe(g)}")
+    for name, info in meta["queries"].items():
+        print(f"  queries {name!r}: {info['n_images']} images, {info['n_matches']} 2D-3D matches (kept outside the graph)")
+    return g, meta
+
+
+def parse_queries(specs):
+    """``[NAME=]PATH`` strings -> {name: path}; the default name is ``queries``."""
+    out = {}
+    for spec in specs or []:
+        name, sep, path = spec.partition("=")
+        name, path = (name, path) if sep else ("queries", spec)
+        if name in out:
+            raise InputError(spec, f"query set name {name!r} given twice")
+        out[name] = path
+    return out
+
+
+def add_arguments(parser: argparse.ArgumentParser):
+    parser.add_argument("--map", required=True, help="kapture map folder")
+    parser.add_argument("--queries", action="append", metavar="[NAME=]PATH",
+                        help="localized query kapture (repeatable, e.g. train=..., test=...)")
+    parser.add_argument("--out", required=True, help="output graph folder")
+    parser.add_argument("--k", type=int, default=GraphConfig.k, help="kNN neighbours per point")
+    parser.add_argument("--descriptor-dtype", choices=["float16", "float32"], default=GraphConfig.descriptor_dtype)
+    parser.add_argument("--split", action="append", metavar="CAMERA_OR_SESSION=SPLIT",
+                        help="assign images of a camera or session to train/val/test (default: all train)")
+    parser.add_argument("--keypoints-type", help="keypoint type to use when the kapture holds several")
+
+
+def run(args):
+    if args.k < 1:
+        raise InputError("--k", "must be at least 1")
+    main(args.map, args.out, parse_queries(args.queries), GraphConfig(args.k, args.descriptor_dtype),
+         args.split, args.keypoints_type)

@@ -1,0 +1,78 @@
+"""Small I/O helpers shared by every stage: the input-error type and atomic outputs."""
+
+import contextlib
+import json
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+
+class InputError(Exception):
+    """Bad user input. The CLI prints it as one line, ``PATH: problem``, and exits non-zero."""
+
+    def __init__(self, path, problem):
+        self.path = str(path)
+        self.problem = problem
+        super().__init__(f"{self.path}: {problem}")
+
+
+@contextlib.contextmanager
+def atomic_dir(out):
+    """Yield a temporary folder beside ``out``; move it into place only if the block succeeds.
+
+    The temporary folder lives in the same parent so the final rename is atomic, and an
+    interrupted or failed write leaves neither a half-written ``out`` nor the temporary folder.
+    """
+    out = Path(out).absolute()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+    try:
+        yield tmp
+        if out.exists():
+            trash = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.parent))
+            os.replace(out, trash / out.name)
+            os.replace(tmp, out)
+            shutil.rmtree(trash, ignore_errors=True)
+        else:
+            os.replace(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+def write_json_atomic(path, obj):
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    with open(tmp, "w") as f:
+        json.dump(obj, f, indent=1)
+    os.replace(tmp, path)
+
+
+def script_path(name):
+    """Full path of a console script installed beside this interpreter (kapture's, COLMAP's)."""
+    import sys
+
+    local = Path(sys.executable).parent / name
+    found = local if local.exists() else shutil.which(name)
+    if not found:
+        raise RuntimeError(f"{name} not found: install the pinned stack (see README)")
+    return str(found)
+
+
+def run_tool(cmd, log_path, cwd=None):
+    """Run an external pipeline step, logging its output; raise with the log's tail on failure."""
+    import subprocess
+    import sys
+
+    env = dict(os.environ)
+    # kapture-localization's pipelines call kapture's scripts by name: put ours first.
+    env["PATH"] = str(Path(sys.executable).parent) + os.pathsep + env.get("PATH", "")
+    with open(log_path, "a") as log:
+        log.write("$ " + " ".join(map(str, cmd)) + "\n")
+        log.flush()
+        rc = subprocess.call([str(c) for c in cmd], stdout=log, stderr=subprocess.STDOUT, cwd=cwd, env=env)
+    if rc != 0:
+        tail = Path(log_path).read_text().splitlines()[-15:]
+        raise RuntimeError(f"{Path(str(cmd[1] if cmd[0] == sys.executable else cmd[0])).name} failed (exit {rc}); "
+                           f"log {log_path}:\n" + "\n".join(tail))

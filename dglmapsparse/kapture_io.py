@@ -1,0 +1,324 @@
+"""Read a kapture map, and optionally a kapture of localized queries, into numpy arrays.
+
+Everything structural goes through the ``kapture`` package's own readers; keypoints and
+descriptors stay numpy arrays (one read per image file), and only the keypoints that observe a
+3D point are kept, because those are the graph's keypoint nodes.
+
+A *localized query kapture* is an ordinary kapture folder holding the query images
+(``sensors/``), their keypoints and descriptors, the estimated poses, and
+``reconstruction/observations.txt`` whose point ids are the *map's* point ids: the inlier
+2D-3D matches of each localized query. ``localize_reference`` writes such folders.
+"""
+
+import argparse
+import logging
+import shutil
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import List, Optional
+
+import kapture
+import kapture.io.csv as kcsv
+import numpy as np
+from kapture.io.features import (
+    FEATURE_FILE_EXTENSION,
+    get_descriptors_fullpath,
+    get_features_fullpath,
+    get_keypoints_fullpath,
+    image_descriptors_from_file,
+    image_keypoints_from_file,
+)
+
+from .io_utils import InputError
+
+logger = logging.getLogger(__name__)
+
+DESCRIPTOR_DTYPES = {"float16": np.float16, "float32": np.float32}
+
+
+@dataclass
+class Observations:
+    """Observations of map points as flat arrays; row i is one keypoint node."""
+
+    point: np.ndarray  # (N_o,) int64 map point id
+    image: np.ndarray  # (N_o,) int64 index into the image list
+    keypoint: np.ndarray  # (N_o,) int64 row in the image's kapture keypoint file
+    xy: np.ndarray  # (N_o, 2) float32 keypoint position in pixels
+    desc: np.ndarray  # (N_o, D) float16/float32
+
+
+@dataclass
+class ImageSet:
+    names: List[str]
+    sensor: np.ndarray  # (N_m,) int64 index into sensor_ids
+    sensor_ids: List[str]
+    timestamp: np.ndarray  # (N_m,) int64
+    session: np.ndarray  # (N_m,) int64 index into session_names
+    session_names: List[str]
+    center: np.ndarray  # (N_m, 3) float64 camera centre in world frame, NaN when no pose
+    n_keypoints: np.ndarray  # (N_m,) int64 keypoints in the kapture file (observing or not)
+
+
+@dataclass
+class KaptureMap:
+    path: str
+    images: ImageSet
+    points_xyz: np.ndarray  # (N_p, 3) float64
+    obs: Observations
+    keypoints_type: str
+    descriptors_type: str
+    descriptor_source_dtype: str
+    extra: dict = field(default_factory=dict)
+
+
+@dataclass
+class LocalizedQueries:
+    path: str
+    images: ImageSet
+    obs: Observations  # obs.point refers to the map's points
+
+
+def _session_name(image_name):
+    # Multi-session kaptures keep one top-level folder per session (CMU slices, our synthetic
+    # world); a flat kapture is one session.
+    return image_name.split("/", 1)[0] if "/" in image_name else ""
+
+
+def _read_kapture(path):
+    path = Path(path)
+    if not path.is_dir():
+        raise InputError(path, "not a folder")
+    if not (path / "sensors" / "sensors.txt").is_file():
+        raise InputError(path, "not a kapture folder (no sensors/sensors.txt)")
+    try:
+        # Observations are read separately, unfiltered: kapture_from_dir silently drops those
+        # that name an image without keypoints, and we want to report them instead.
+        return kcsv.kapture_from_dir(
+            str(path), skip_list=[kapture.Observations, kapture.Matches, kapture.GlobalFeatures]
+        )
+    except Exception as e:  # kapture raises asserts/ValueErrors with no file name
+        raise InputError(path, f"kapture could not read it: {type(e).__name__}: {e}") from e
+
+
+def _image_set(kd, path):
+    if kd.records_camera is None or len(kd.records_camera) == 0:
+        raise InputError(Path(path) / "sensors" / "records_camera.txt", "missing or empty")
+    records = sorted(kapture.flatten(kd.records_camera), key=lambda r: r[2])
+    names = [r[2] for r in records]
+    if len(set(names)) != len(names):
+        raise InputError(Path(path) / "sensors" / "records_camera.txt", "an image name appears twice")
+    sensor_ids = sorted({r[1] for r in records})
+    session_names = sorted({_session_name(n) for n in names})
+    trajectories = kd.trajectories
+    if trajectories is not None and kd.rigs is not None and len(kd.rigs) > 0:
+        trajectories = kapture.rigs_remove(trajectories, kd.rigs)
+    center = np.full((len(records), 3), np.nan)
+    for i, (ts, sensor, _) in enumerate(records):
+        if trajectories is not None and (ts, sensor) in trajectories:
+            center[i] = trajectories[ts, sensor].inverse().t.ravel()
+    sensor_index = {s: i for i, s in enumerate(sensor_ids)}
+    session_index = {s: i for i, s in enumerate(session_names)}
+    return ImageSet(
+        names=names,
+        sensor=np.array([sensor_index[r[1]] for r in records], dtype=np.int64),
+        sensor_ids=sensor_ids,
+        timestamp=np.array([r[0] for r in records], dtype=np.int64),
+        session=np.array([session_index[_session_name(n)] for n in names], dtype=np.int64),
+        session_names=session_names,
+        center=center,
+        n_keypoints=np.zeros(len(records), dtype=np.int64),
+    )
+
+
+def _feature_types(kd, path, keypoints_type):
+    kp_types = sorted((kd.keypoints or {}).keys())
+    if not kp_types:
+        raise InputError(Path(path) / "reconstruction" / "keypoints", "no keypoints")
+    if keypoints_type is None:
+        if len(kp_types) > 1:
+            raise InputError(path, f"several keypoint types {kp_types}: choose one with --keypoints-type")
+        keypoints_type = kp_types[0]
+    if keypoints_type not in kp_types:
+        raise InputError(path, f"no keypoints of type {keypoints_type!r} (has {kp_types})")
+    desc_types = sorted(t for t, d in (kd.descriptors or {}).items() if d.keypoints_type == keypoints_type)
+    if not desc_types:
+        raise InputError(Path(path) / "reconstruction" / "descriptors", f"no descriptors for keypoints {keypoints_type!r}")
+    return keypoints_type, desc_types[0]
+
+
+def _read_observations(path, keypoints_type, image_names, n_points):
+    """Flat (point, image, keypoint) arrays from kapture's observations reader."""
+    obs_file = Path(path) / "reconstruction" / "observations.txt"
+    if not obs_file.is_file():
+        raise InputError(obs_file, "missing: the kapture has no observations")
+    try:
+        observations = kcsv.observations_from_file(str(obs_file))
+    except Exception as e:
+        raise InputError(obs_file, f"kapture could not read it: {type(e).__name__}: {e}") from e
+    image_index = {n: i for i, n in enumerate(image_names)}
+    points, images, kps = [], [], []
+    for point_id in observations.keys():
+        for image_name, kp in observations[point_id].get(keypoints_type, []):
+            if image_name not in image_index:
+                raise InputError(obs_file, f"point {point_id} is observed in image {image_name!r}, which is not in records_camera.txt")
+            points.append(point_id)
+            images.append(image_index[image_name])
+            kps.append(kp)
+    point = np.asarray(points, dtype=np.int64)
+    image = np.asarray(images, dtype=np.int64)
+    keypoint = np.asarray(kps, dtype=np.int64)
+    if len(point) == 0:
+        raise InputError(obs_file, f"no observations of keypoint type {keypoints_type!r}")
+    if n_points is not None and (point.max() >= n_points or point.min() < 0):
+        bad = int(point[(point >= n_points) | (point < 0)][0])
+        raise InputError(obs_file, f"point id {bad} does not exist (the map has {n_points} points)")
+    # Sorting by (image, keypoint) lets us read each feature file once, in order.
+    order = np.lexsort((keypoint, image))
+    return obs_file, point[order], image[order], keypoint[order]
+
+
+def _read_features(kd, path, images, image, keypoint, keypoints_type, descriptors_type, dtype):
+    kconf = kd.keypoints[keypoints_type]
+    dconf = kd.descriptors[descriptors_type]
+    xy = np.empty((len(image), 2), dtype=np.float32)
+    desc = np.empty((len(image), dconf.dsize), dtype=dtype)
+    bounds = np.searchsorted(image, np.arange(len(images.names) + 1))
+    for i, name in enumerate(images.names):
+        lo, hi = bounds[i], bounds[i + 1]
+        kp_file = get_keypoints_fullpath(keypoints_type, str(path), name)
+        desc_file = get_descriptors_fullpath(descriptors_type, str(path), name)
+        has_kp, has_desc = Path(kp_file).is_file(), Path(desc_file).is_file()
+        if hi == lo and not has_kp:
+            continue
+        if not has_kp:
+            raise InputError(kp_file, f"missing, but observations name keypoints of image {name!r}")
+        if not has_desc:
+            raise InputError(desc_file, f"missing: image {name!r} has keypoints but no descriptors")
+        try:
+            kps = image_keypoints_from_file(kp_file, kconf.dtype, kconf.dsize)
+            descs = image_descriptors_from_file(desc_file, dconf.dtype, dconf.dsize)
+        except ValueError as e:
+            raise InputError(kp_file, f"unreadable feature file pair: {e}") from e
+        if len(kps) != len(descs):
+            raise InputError(desc_file, f"{len(descs)} descriptors but {len(kps)} keypoints in {kp_file}")
+        images.n_keypoints[i] = len(kps)
+        rows = keypoint[lo:hi]
+        if hi > lo and (rows.max() >= len(kps) or rows.min() < 0):
+            bad = int(rows[(rows >= len(kps)) | (rows < 0)][0])
+            raise InputError(
+                Path(path) / "reconstruction" / "observations.txt",
+                f"keypoint {bad} of image {name!r} does not exist ({len(kps)} keypoints in {kp_file})",
+            )
+        d = descs[rows]
+        if np.issubdtype(d.dtype, np.floating) and not np.isfinite(d).all():
+            raise InputError(desc_file, "descriptors contain NaN or infinite values")
+        xy[lo:hi] = kps[rows, :2]
+        desc[lo:hi] = d
+    return xy, desc
+
+
+def load_map(path, keypoints_type: Optional[str] = None, descriptor_dtype: str = "float16") -> KaptureMap:
+    """Load a kapture SfM map: images, poses, points3d, and the keypoints observing them."""
+    dtype = DESCRIPTOR_DTYPES[descriptor_dtype]
+    kd = _read_kapture(path)
+    points_file = Path(path) / "reconstruction" / "points3d.txt"
+    if kd.points3d is None or len(kd.points3d) == 0:
+        raise InputError(points_file, "the map has no points3d")
+    xyz = np.asarray(kd.points3d[:, :3], dtype=np.float64)
+    if not np.isfinite(xyz).all():
+        raise InputError(points_file, "points3d contain NaN or infinite coordinates")
+    images = _image_set(kd, path)
+    keypoints_type, descriptors_type = _feature_types(kd, path, keypoints_type)
+    _, point, image, keypoint = _read_observations(path, keypoints_type, images.names, len(xyz))
+    xy, desc = _read_features(kd, path, images, image, keypoint, keypoints_type, descriptors_type, dtype)
+    logger.info("map %s: %d images, %d points, %d observations", path, len(images.names), len(xyz), len(point))
+    return KaptureMap(
+        path=str(Path(path).absolute()),
+        images=images,
+        points_xyz=xyz,
+        obs=Observations(point, image, keypoint, xy, desc),
+        keypoints_type=keypoints_type,
+        descriptors_type=descriptors_type,
+        descriptor_source_dtype=np.dtype(kd.descriptors[descriptors_type].dtype).name,
+    )
+
+
+def load_localized_queries(path, n_map_points: int, keypoints_type: Optional[str] = None, descriptor_dtype: str = "float16") -> LocalizedQueries:
+    """Load query images and their inlier 2D-3D matches to the map (map point ids)."""
+    dtype = DESCRIPTOR_DTYPES[descriptor_dtype]
+    kd = _read_kapture(path)
+    images = _image_set(kd, path)
+    keypoints_type, descriptors_type = _feature_types(kd, path, keypoints_type)
+    _, point, image, keypoint = _read_observations(path, keypoints_type, images.names, n_map_points)
+    xy, desc = _read_features(kd, path, images, image, keypoint, keypoints_type, descriptors_type, dtype)
+    logger.info("queries %s: %d images, %d 2D-3D matches", path, len(images.names), len(point))
+    return LocalizedQueries(str(Path(path).absolute()), images, Observations(point, image, keypoint, xy, desc))
+
+
+def feature_files(kind, folder, image_name):
+    """Path of one image's feature file in a features folder (the one holding keypoints.txt)."""
+    return Path(folder) / (image_name + FEATURE_FILE_EXTENSION[kind])
+
+
+def feature_type(folder):
+    """kapture 1.1 names a feature *type* by its folder: ``reconstruction/keypoints/TYPE`` inside
+    a kapture, ``TYPE/keypoints`` for kapture-localization's orphan features."""
+    folder = Path(folder).absolute()
+    return folder.parent.name if folder.name in ("keypoints", "descriptors") else folder.name
+
+
+def write_kapture(out, base, image_names, keypoints_dir, descriptors_dir, points3d=None, observations=None):
+    """Write a self-contained kapture: ``base``'s sensors/rigs/poses for ``image_names``, their
+    feature files copied from the given feature folders, and an optional reconstruction.
+
+    ``base`` is a kapture.Kapture (as read by kapture_from_dir); the output is written with
+    kapture's own writers into ``out``, which must be a fresh folder (callers use atomic_dir).
+    """
+    keep = set(image_names)
+    records = kapture.RecordsCamera()
+    for ts, sensor, name in kapture.flatten(base.records_camera):
+        if name in keep:
+            records[ts, sensor] = name
+    ktype, dtype = feature_type(keypoints_dir), feature_type(descriptors_dir)
+    kconf = kcsv.keypoints_config_from_file(str(Path(keypoints_dir) / "keypoints.txt"))
+    dconf = kcsv.descriptors_config_from_file(str(Path(descriptors_dir) / "descriptors.txt"))
+    with_features = {n for n in keep if feature_files(kapture.Keypoints, keypoints_dir, n).is_file()}
+    keypoints = kapture.Keypoints(kconf.name, kconf.dtype, kconf.dsize, with_features)
+    descriptors = kapture.Descriptors(dconf.name, dconf.dtype, dconf.dsize, dconf.keypoints_type, dconf.metric_type, with_features)
+    kd = kapture.Kapture(
+        sensors=base.sensors,
+        rigs=base.rigs,
+        trajectories=base.trajectories,
+        records_camera=records,
+        keypoints={ktype: keypoints},
+        descriptors={dtype: descriptors},
+        points3d=points3d,
+        observations=observations,
+    )
+    kcsv.kapture_to_dir(str(out), kd)
+    for kind, src, ftype in ((kapture.Keypoints, keypoints_dir, ktype), (kapture.Descriptors, descriptors_dir, dtype)):
+        for name in with_features:
+            dst = Path(get_features_fullpath(kind, ftype, str(out), name))
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(feature_files(kind, src, name), dst)
+    return ktype, dtype
+
+
+def main(map_path, queries_path=None, keypoints_type=None):
+    kmap = load_map(map_path, keypoints_type)
+    print(f"{map_path}: {len(kmap.images.names)} images, {len(kmap.points_xyz)} points, {len(kmap.obs.point)} observations, "
+          f"keypoints {kmap.keypoints_type!r}, descriptors {kmap.descriptors_type!r} ({kmap.descriptor_source_dtype} x {kmap.obs.desc.shape[1]})")
+    if queries_path:
+        q = load_localized_queries(queries_path, len(kmap.points_xyz), keypoints_type)
+        print(f"{queries_path}: {len(q.images.names)} query images, {len(q.obs.point)} 2D-3D matches")
+    return kmap
+
+
+def add_arguments(parser: argparse.ArgumentParser):
+    parser.add_argument("--map", required=True, help="kapture map folder (points3d, observations, features)")
+    parser.add_argument("--queries", help="kapture of localized queries (observations refer to map points)")
+    parser.add_argument("--keypoints-type", help="keypoint type to use when the kapture holds several")
+
+
+def run(args):
+    main(args.map, args.queries, args.keypoints_type)

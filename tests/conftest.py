@@ -1,0 +1,72 @@
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+SAMPLES = Path(os.environ.get("DGLMAPSPARSE_SAMPLES", ROOT.parent / "shared" / "data" / "kapture-samples"))
+IN_CI = os.environ.get("CI", "").lower() == "true"
+
+
+def _require(ok, what):
+    # In CI nothing the mission needs may skip: a missing sample or COLMAP is a failure there.
+    if not ok:
+        if IN_CI:
+            pytest.fail(f"{what} is missing in CI")
+        pytest.skip(f"{what} is missing")
+
+
+@pytest.fixture(scope="session")
+def maupertuis():
+    path = SAMPLES / "maupertuis"
+    _require((path / "sensors").is_dir(), f"kapture sample {path}")
+    return path
+
+
+@pytest.fixture(scope="session")
+def virtual_gallery():
+    path = SAMPLES / "virtual_gallery"
+    _require((path / "mapping").is_dir(), f"kapture sample {path}")
+    return path
+
+
+@pytest.fixture(scope="session")
+def colmap():
+    _require(shutil.which("colmap") is not None, "the colmap binary")
+    return shutil.which("colmap")
+
+
+@pytest.fixture(scope="session")
+def vg_features(virtual_gallery):
+    lf = virtual_gallery / "local_features" / "r2d2_500"
+    return dict(keypoints=lf / "keypoints", descriptors=lf / "descriptors",
+                global_features=virtual_gallery / "global_features" / "AP-GeM-LM18" / "global_features")
+
+
+@pytest.fixture(scope="session")
+def vg_map(tmp_path_factory, virtual_gallery, vg_features, colmap):
+    """virtual_gallery's mapping images triangulated by kapture-localization's pipeline."""
+    from dglmapsparse import triangulate
+
+    out = tmp_path_factory.mktemp("vg") / "map"
+    triangulate.main(virtual_gallery / "mapping", out, **vg_features)
+    return out
+
+
+@pytest.fixture(scope="session")
+def vg_queries(tmp_path_factory, virtual_gallery, vg_features, vg_map):
+    """virtual_gallery's 4 queries localized on vg_map by kapture-localization's pipeline."""
+    from dglmapsparse import localize_reference
+
+    out = tmp_path_factory.mktemp("vg") / "queries"
+    localize_reference.main(vg_map, virtual_gallery / "query", out, **vg_features)
+    return out
+
+
+def run_cli(*args):
+    """Run the installed command as a user would; returns the CompletedProcess."""
+    return subprocess.run([sys.executable, "-m", "dglmapsparse", *map(str, args)],
+                          capture_output=True, text=True, env={**os.environ, "DGLBACKEND": "pytorch"})
