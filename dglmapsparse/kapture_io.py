@@ -13,6 +13,7 @@ A *localized query kapture* is an ordinary kapture folder holding the query imag
 import argparse
 import logging
 import shutil
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import List, Optional
@@ -93,9 +94,12 @@ def _read_kapture(path):
     try:
         # Observations are read separately, unfiltered: kapture_from_dir silently drops those
         # that name an image without keypoints, and we want to report them instead.
-        return kcsv.kapture_from_dir(
-            str(path), skip_list=[kapture.Observations, kapture.Matches, kapture.GlobalFeatures]
-        )
+        with warnings.catch_warnings():
+            # an empty points3d.txt makes numpy warn; we report it ourselves, in one line
+            warnings.filterwarnings("ignore", message="loadtxt: input contained no data")
+            return kcsv.kapture_from_dir(
+                str(path), skip_list=[kapture.Observations, kapture.Matches, kapture.GlobalFeatures]
+            )
     except Exception as e:  # kapture raises asserts/ValueErrors with no file name
         raise InputError(path, f"kapture could not read it: {type(e).__name__}: {e}") from e
 

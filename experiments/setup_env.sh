@@ -15,7 +15,7 @@ fi
 stamp="$(cat "$ROOT/constraints.txt" "$ROOT/setup.py" | sha256sum | cut -d' ' -f1)"
 if [ "$(cat "$VENV/.dglmapsparse-stamp" 2>/dev/null)" != "$stamp" ]; then
   echo "setup_env: installing the pinned stack into $VENV (a few minutes the first time)" >&2
-  "$VENV/bin/python" -m pip install -q -c "$ROOT/constraints.txt" "setuptools<70" pip
+  "$VENV/bin/python" -m pip install -q -c "$ROOT/constraints.txt" "setuptools<70"
   "$VENV/bin/python" -m pip install -q -c "$ROOT/constraints.txt" -e "$ROOT[test]"
   echo "$stamp" > "$VENV/.dglmapsparse-stamp"
 fi

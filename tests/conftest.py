@@ -52,7 +52,9 @@ def vg_map(tmp_path_factory, virtual_gallery, vg_features, colmap):
     from dglmapsparse import triangulate
 
     out = tmp_path_factory.mktemp("vg") / "map"
+    before = snapshot(virtual_gallery)
     triangulate.main(virtual_gallery / "mapping", out, **vg_features)
+    assert snapshot(virtual_gallery) == before, "the input kapture was modified"
     return out
 
 
@@ -62,8 +64,16 @@ def vg_queries(tmp_path_factory, virtual_gallery, vg_features, vg_map):
     from dglmapsparse import localize_reference
 
     out = tmp_path_factory.mktemp("vg") / "queries"
+    before = snapshot(virtual_gallery), snapshot(vg_map)
     localize_reference.main(vg_map, virtual_gallery / "query", out, **vg_features)
+    assert (snapshot(virtual_gallery), snapshot(vg_map)) == before, "an input kapture was modified"
     return out
+
+
+def snapshot(folder):
+    """Every file below ``folder`` with its size and mtime: to check inputs are left alone."""
+    return sorted((str(p.relative_to(folder)), p.stat().st_size, p.stat().st_mtime_ns)
+                  for p in Path(folder).rglob("*"))
 
 
 def run_cli(*args):

@@ -132,3 +132,17 @@ def test_splits_by_camera(vg_map, tmp_path):
     split = g.nodes["image"].data["split"].numpy()
     cam1 = np.array(["camera_1" in n for n in meta["image_names"]])
     assert (split[cam1] == G.SPLITS.index("test")).all() and (split[~cam1] == 0).all()
+
+
+def test_interrupted_save_leaves_no_output(built, tmp_path, monkeypatch):
+    import dgl
+
+    _, g, meta = built
+
+    def boom(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(dgl, "save_graphs", boom)
+    with pytest.raises(KeyboardInterrupt):
+        G.save_graph(tmp_path / "g", g, meta)
+    assert list(tmp_path.iterdir()) == []
