@@ -139,8 +139,14 @@ def build_graph(kmap, queries: Optional[Dict[str, object]] = None, conf: Optiona
         g.nodes["point"].data[f"n_query_obs_{name}"] = t(np.bincount(pairs[:, 0], minlength=n_p).astype(np.int64))
         meta["queries"][name] = {"path": q.path, "n_images": len(q.images.names), "n_matches": int(len(q.obs.point))}
         query_arrays[name] = dict(
-            image_names=np.array(q.images.names), point=q.obs.point, image=q.obs.image, keypoint=q.obs.keypoint,
-            xy=q.obs.xy, sensor=q.images.sensor, timestamp=q.images.timestamp, center=q.images.center,
+            image_names=np.array(q.images.names),
+            point=q.obs.point,
+            image=q.obs.image,
+            keypoint=q.obs.keypoint,
+            xy=q.obs.xy,
+            sensor=q.images.sensor,
+            timestamp=q.images.timestamp,
+            center=q.images.center,
         )
     return g, meta, query_arrays
 
@@ -194,7 +200,9 @@ def main(map_path, out, queries=None, conf: Optional[GraphConfig] = None, splits
     save_graph(out, g, meta, query_arrays)
     print(f"{out}: graph of {map_path}\n{describe(g)}")
     for name, info in meta["queries"].items():
-        print(f"  queries {name!r}: {info['n_images']} images, {info['n_matches']} 2D-3D matches (kept outside the graph)")
+        print(
+            f"  queries {name!r}: {info['n_images']} images, {info['n_matches']} 2D-3D matches (kept outside the graph)"
+        )
     return g, meta
 
 
@@ -212,18 +220,32 @@ def parse_queries(specs):
 
 def add_arguments(parser: argparse.ArgumentParser):
     parser.add_argument("--map", required=True, help="kapture map folder")
-    parser.add_argument("--queries", action="append", metavar="[NAME=]PATH",
-                        help="localized query kapture (repeatable, e.g. train=..., test=...)")
+    parser.add_argument(
+        "--queries",
+        action="append",
+        metavar="[NAME=]PATH",
+        help="localized query kapture (repeatable, e.g. train=..., test=...)",
+    )
     parser.add_argument("--out", required=True, help="output graph folder")
     parser.add_argument("--k", type=int, default=GraphConfig.k, help="kNN neighbours per point")
     parser.add_argument("--descriptor-dtype", choices=["float16", "float32"], default=GraphConfig.descriptor_dtype)
-    parser.add_argument("--split", action="append", metavar="CAMERA_OR_SESSION=SPLIT",
-                        help="assign images of a camera or session to train/val/test (default: all train)")
+    parser.add_argument(
+        "--split",
+        action="append",
+        metavar="CAMERA_OR_SESSION=SPLIT",
+        help="assign images of a camera or session to train/val/test (default: all train)",
+    )
     parser.add_argument("--keypoints-type", help="keypoint type to use when the kapture holds several")
 
 
 def run(args):
     if args.k < 1:
         raise InputError("--k", "must be at least 1")
-    main(args.map, args.out, parse_queries(args.queries), GraphConfig(args.k, args.descriptor_dtype),
-         args.split, args.keypoints_type)
+    main(
+        args.map,
+        args.out,
+        parse_queries(args.queries),
+        GraphConfig(args.k, args.descriptor_dtype),
+        args.split,
+        args.keypoints_type,
+    )

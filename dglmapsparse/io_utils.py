@@ -74,5 +74,7 @@ def run_tool(cmd, log_path, cwd=None):
         rc = subprocess.call([str(c) for c in cmd], stdout=log, stderr=subprocess.STDOUT, cwd=cwd, env=env)
     if rc != 0:
         tail = Path(log_path).read_text().splitlines()[-15:]
-        raise RuntimeError(f"{Path(str(cmd[1] if cmd[0] == sys.executable else cmd[0])).name} failed (exit {rc}); "
-                           f"log {log_path}:\n" + "\n".join(tail))
+        raise RuntimeError(
+            f"{Path(str(cmd[1] if cmd[0] == sys.executable else cmd[0])).name} failed (exit {rc}); "
+            f"log {log_path}:\n" + "\n".join(tail)
+        )

@@ -146,7 +146,9 @@ def _feature_types(kd, path, keypoints_type):
         raise InputError(path, f"no keypoints of type {keypoints_type!r} (has {kp_types})")
     desc_types = sorted(t for t, d in (kd.descriptors or {}).items() if d.keypoints_type == keypoints_type)
     if not desc_types:
-        raise InputError(Path(path) / "reconstruction" / "descriptors", f"no descriptors for keypoints {keypoints_type!r}")
+        raise InputError(
+            Path(path) / "reconstruction" / "descriptors", f"no descriptors for keypoints {keypoints_type!r}"
+        )
     return keypoints_type, desc_types[0]
 
 
@@ -164,7 +166,10 @@ def _read_observations(path, keypoints_type, image_names, n_points):
     for point_id in observations.keys():
         for image_name, kp in observations[point_id].get(keypoints_type, []):
             if image_name not in image_index:
-                raise InputError(obs_file, f"point {point_id} is observed in image {image_name!r}, which is not in records_camera.txt")
+                raise InputError(
+                    obs_file,
+                    f"point {point_id} is observed in image {image_name!r}, which is not in records_camera.txt",
+                )
             points.append(point_id)
             images.append(image_index[image_name])
             kps.append(kp)
@@ -247,7 +252,9 @@ def load_map(path, keypoints_type: Optional[str] = None, descriptor_dtype: str =
     )
 
 
-def load_localized_queries(path, n_map_points: int, keypoints_type: Optional[str] = None, descriptor_dtype: str = "float16") -> LocalizedQueries:
+def load_localized_queries(
+    path, n_map_points: int, keypoints_type: Optional[str] = None, descriptor_dtype: str = "float16"
+) -> LocalizedQueries:
     """Load query images and their inlier 2D-3D matches to the map (map point ids)."""
     dtype = DESCRIPTOR_DTYPES[descriptor_dtype]
     kd = _read_kapture(path)
@@ -288,7 +295,9 @@ def write_kapture(out, base, image_names, keypoints_dir, descriptors_dir, points
     dconf = kcsv.descriptors_config_from_file(str(Path(descriptors_dir) / "descriptors.txt"))
     with_features = {n for n in keep if feature_files(kapture.Keypoints, keypoints_dir, n).is_file()}
     keypoints = kapture.Keypoints(kconf.name, kconf.dtype, kconf.dsize, with_features)
-    descriptors = kapture.Descriptors(dconf.name, dconf.dtype, dconf.dsize, dconf.keypoints_type, dconf.metric_type, with_features)
+    descriptors = kapture.Descriptors(
+        dconf.name, dconf.dtype, dconf.dsize, dconf.keypoints_type, dconf.metric_type, with_features
+    )
     kd = kapture.Kapture(
         sensors=base.sensors,
         rigs=base.rigs,
@@ -310,8 +319,12 @@ def write_kapture(out, base, image_names, keypoints_dir, descriptors_dir, points
 
 def main(map_path, queries_path=None, keypoints_type=None):
     kmap = load_map(map_path, keypoints_type)
-    print(f"{map_path}: {len(kmap.images.names)} images, {len(kmap.points_xyz)} points, {len(kmap.obs.point)} observations, "
-          f"keypoints {kmap.keypoints_type!r}, descriptors {kmap.descriptors_type!r} ({kmap.descriptor_source_dtype} x {kmap.obs.desc.shape[1]})")
+    n_images, n_points, n_obs = len(kmap.images.names), len(kmap.points_xyz), len(kmap.obs.point)
+    desc = f"{kmap.descriptor_source_dtype} x {kmap.obs.desc.shape[1]}"
+    print(
+        f"{map_path}: {n_images} images, {n_points} points, {n_obs} observations, "
+        f"keypoints {kmap.keypoints_type!r}, descriptors {kmap.descriptors_type!r} ({desc})"
+    )
     if queries_path:
         q = load_localized_queries(queries_path, len(kmap.points_xyz), keypoints_type)
         print(f"{queries_path}: {len(q.images.names)} query images, {len(q.obs.point)} 2D-3D matches")

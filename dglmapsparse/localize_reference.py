@@ -32,21 +32,33 @@ class LocalizeConfig:
     colmap_config: int = 2  # kapture_pipeline_localize.py --config, as in the tutorial
 
 
-def main(map_dir, query, out, keypoints, descriptors, global_features=None, pairs=None,
-         conf: Optional[LocalizeConfig] = None):
+def main(
+    map_dir, query, out, keypoints, descriptors, global_features=None, pairs=None, conf: Optional[LocalizeConfig] = None
+):
     import pycolmap
 
     conf = conf or LocalizeConfig()
     map_dir, query = Path(map_dir), Path(query)
     colmap_map = map_dir / "colmap"
     if not (colmap_map / "reconstruction").is_dir() or not (colmap_map / "point3d_ids.txt").is_file():
-        raise InputError(map_dir, "no COLMAP model (colmap/reconstruction): build the map with `dglmapsparse triangulate`")
+        raise InputError(
+            map_dir, "no COLMAP model (colmap/reconstruction): build the map with `dglmapsparse triangulate`"
+        )
     if not (query / "sensors" / "sensors.txt").is_file():
         raise InputError(query, "not a kapture folder (no sensors/sensors.txt)")
     if not global_features and not pairs:
         raise InputError(query, "need --global-features or --pairs to choose image pairs")
-    base = kcsv.kapture_from_dir(str(query), skip_list=[kapture.Keypoints, kapture.Descriptors, kapture.GlobalFeatures,
-                                                        kapture.Matches, kapture.Points3d, kapture.Observations])
+    base = kcsv.kapture_from_dir(
+        str(query),
+        skip_list=[
+            kapture.Keypoints,
+            kapture.Descriptors,
+            kapture.GlobalFeatures,
+            kapture.Matches,
+            kapture.Points3d,
+            kapture.Observations,
+        ],
+    )
     point_ids = np.loadtxt(colmap_map / "point3d_ids.txt", dtype=np.int64, ndmin=1)
     with atomic_dir(out) as tmp:
         work = tmp / "localize"
@@ -54,15 +66,42 @@ def main(map_dir, query, out, keypoints, descriptors, global_features=None, pair
         # Everything the pipeline writes (matches, proxies, COLMAP db) goes into our work folder:
         # the map's own COLMAP workspace is copied, never written to.
         shutil.copytree(colmap_map, work / "colmap_map", ignore=shutil.ignore_patterns("matches*"))
-        cmd = [sys.executable, script_path("kapture_pipeline_localize.py"), "-v", "info",
-               "-i", map_dir.absolute(), "--query", query.absolute(),
-               "-kpt", Path(keypoints).absolute(), "-desc", Path(descriptors).absolute(),
-               "-matches", work / "matches", "-matches-gv", work / "matches_gv",
-               "--colmap-map", work / "colmap_map", "-o", work, "--topk", conf.topk, "--config", conf.colmap_config,
-               "--auto-python-binary", "--skip", "export_LTVL2020"]
+        cmd = [
+            sys.executable,
+            script_path("kapture_pipeline_localize.py"),
+            "-v",
+            "info",
+            "-i",
+            map_dir.absolute(),
+            "--query",
+            query.absolute(),
+            "-kpt",
+            Path(keypoints).absolute(),
+            "-desc",
+            Path(descriptors).absolute(),
+            "-matches",
+            work / "matches",
+            "-matches-gv",
+            work / "matches_gv",
+            "--colmap-map",
+            work / "colmap_map",
+            "-o",
+            work,
+            "--topk",
+            conf.topk,
+            "--config",
+            conf.colmap_config,
+            "--auto-python-binary",
+            "--skip",
+            "export_LTVL2020",
+        ]
         if not base.trajectories:
             cmd += ["evaluate"]  # no ground truth to evaluate against
-        cmd += ["-gfeat", Path(global_features).absolute()] if global_features else ["--pairsfile-path", Path(pairs).absolute()]
+        cmd += (
+            ["-gfeat", Path(global_features).absolute()]
+            if global_features
+            else ["--pairsfile-path", Path(pairs).absolute()]
+        )
         run_tool(cmd, tmp / "localize.log")
 
         rec = pycolmap.Reconstruction(str(work / "colmap_localized" / "reconstruction"))
@@ -106,5 +145,13 @@ def add_arguments(parser: argparse.ArgumentParser):
 
 
 def run(args):
-    main(args.map, args.query, args.out, args.keypoints, args.descriptors, args.global_features, args.pairs,
-         LocalizeConfig(topk=args.topk))
+    main(
+        args.map,
+        args.query,
+        args.out,
+        args.keypoints,
+        args.descriptors,
+        args.global_features,
+        args.pairs,
+        LocalizeConfig(topk=args.topk),
+    )

@@ -83,8 +83,13 @@ def image_loader(g, images, sampler=None, shuffle=True, batch_size=1, **kwargs):
 
     sampler = sampler or image_sampler(g)
     return dgl.dataloading.DataLoader(
-        g, {"image": torch.as_tensor(images, dtype=g.idtype)}, sampler,
-        batch_size=batch_size, shuffle=shuffle, drop_last=False, **kwargs,
+        g,
+        {"image": torch.as_tensor(images, dtype=g.idtype)},
+        sampler,
+        batch_size=batch_size,
+        shuffle=shuffle,
+        drop_last=False,
+        **kwargs,
     )
 
 
@@ -105,8 +110,13 @@ def add_arguments(parser):
     parser.add_argument("--graph", required=True, help="graph folder written by `dglmapsparse graph`")
     parser.add_argument("--image", required=True, help="map image name or index")
     for et in HOPS:
-        parser.add_argument(f"--fanout-{et[1].replace('_', '-')}", type=int, default=-1, dest=f"fanout_{et[1]}",
-                            help=f"neighbours sampled along {et[1]} ({et[0]}->{et[2]}); -1 = all")
+        parser.add_argument(
+            f"--fanout-{et[1].replace('_', '-')}",
+            type=int,
+            default=-1,
+            dest=f"fanout_{et[1]}",
+            help=f"neighbours sampled along {et[1]} ({et[0]}->{et[2]}); -1 = all",
+        )
 
 
 def run(args):
@@ -123,8 +133,10 @@ def run(args):
         raise InputError(args.graph, f"no map image {args.image!r}")
     conf = SamplerConfig({et[1]: getattr(args, f"fanout_{et[1]}") for et in HOPS})
     sub = sample_image(g, image, image_sampler(g, conf))
-    print(f"image {image} ({names[image]}): {len(sub.points)} observed points, "
-          f"{len(sub.knn_points)} points with kNN neighbours, {len(sub.keypoints)} keypoints feeding g1")
+    print(
+        f"image {image} ({names[image]}): {len(sub.points)} observed points, "
+        f"{len(sub.knn_points)} points with kNN neighbours, {len(sub.keypoints)} keypoints feeding g1"
+    )
     for i, block in enumerate(sub.blocks):
         edges = {et[1]: block.num_edges(et) for et in block.canonical_etypes if block.num_edges(et)}
         src = {nt: block.num_src_nodes(nt) for nt in block.srctypes if block.num_src_nodes(nt)}
@@ -132,5 +144,13 @@ def run(args):
         print(f"  block {i}: {src} -> {dst} along {edges}")
 
 
-__all__ = ["CONTAINING", "HOPS", "ImageSubgraph", "SamplerConfig", "full_blocks", "image_loader",
-           "image_sampler", "sample_image"]
+__all__ = [
+    "CONTAINING",
+    "HOPS",
+    "ImageSubgraph",
+    "SamplerConfig",
+    "full_blocks",
+    "image_loader",
+    "image_sampler",
+    "sample_image",
+]

@@ -41,8 +41,15 @@ def _features_dir(mapping, given, kind):
     return types[0]
 
 
-def main(mapping, out, keypoints=None, descriptors=None, global_features=None, pairs=None,
-         conf: Optional[MappingConfig] = None):
+def main(
+    mapping,
+    out,
+    keypoints=None,
+    descriptors=None,
+    global_features=None,
+    pairs=None,
+    conf: Optional[MappingConfig] = None,
+):
     """Triangulate ``mapping`` (a kapture with poses) into a kapture map at ``out``."""
     import pycolmap
 
@@ -54,17 +61,49 @@ def main(mapping, out, keypoints=None, descriptors=None, global_features=None, p
     desc_dir = _features_dir(mapping, descriptors, "descriptors")
     if not global_features and not pairs:
         raise InputError(mapping, "need --global-features or --pairs to choose image pairs")
-    base = kcsv.kapture_from_dir(str(mapping), skip_list=[kapture.Keypoints, kapture.Descriptors, kapture.GlobalFeatures,
-                                                          kapture.Matches, kapture.Points3d, kapture.Observations])
+    base = kcsv.kapture_from_dir(
+        str(mapping),
+        skip_list=[
+            kapture.Keypoints,
+            kapture.Descriptors,
+            kapture.GlobalFeatures,
+            kapture.Matches,
+            kapture.Points3d,
+            kapture.Observations,
+        ],
+    )
     with atomic_dir(out) as tmp:
         colmap = tmp / "colmap"
         colmap.mkdir()
-        cmd = [sys.executable, script_path("kapture_pipeline_mapping.py"), "-v", "info", "-i", mapping.absolute(),
-               "-kpt", kpt_dir.absolute(), "-desc", desc_dir.absolute(),
-               "-matches", colmap / "matches", "-matches-gv", colmap / "matches_gv",
-               "--colmap-map", colmap, "--topk", conf.topk, "--config", conf.triangulator_config,
-               "--auto-python-binary", "--remove-intermediate"]
-        cmd += ["-gfeat", Path(global_features).absolute()] if global_features else ["--pairsfile-path", Path(pairs).absolute()]
+        cmd = [
+            sys.executable,
+            script_path("kapture_pipeline_mapping.py"),
+            "-v",
+            "info",
+            "-i",
+            mapping.absolute(),
+            "-kpt",
+            kpt_dir.absolute(),
+            "-desc",
+            desc_dir.absolute(),
+            "-matches",
+            colmap / "matches",
+            "-matches-gv",
+            colmap / "matches_gv",
+            "--colmap-map",
+            colmap,
+            "--topk",
+            conf.topk,
+            "--config",
+            conf.triangulator_config,
+            "--auto-python-binary",
+            "--remove-intermediate",
+        ]
+        cmd += (
+            ["-gfeat", Path(global_features).absolute()]
+            if global_features
+            else ["--pairsfile-path", Path(pairs).absolute()]
+        )
         run_tool(cmd, tmp / "mapping.log")
 
         rec = pycolmap.Reconstruction(str(colmap / "reconstruction"))
@@ -91,12 +130,21 @@ def add_arguments(parser: argparse.ArgumentParser):
     parser.add_argument("--mapping", required=True, help="kapture with mapping images, poses (and features)")
     parser.add_argument("--out", required=True, help="output kapture map folder")
     parser.add_argument("--keypoints", help="keypoints folder (holding keypoints.txt); default: the kapture's own")
-    parser.add_argument("--descriptors", help="descriptors folder (holding descriptors.txt); default: the kapture's own")
+    parser.add_argument(
+        "--descriptors", help="descriptors folder (holding descriptors.txt); default: the kapture's own"
+    )
     parser.add_argument("--global-features", help="global features folder, for retrieval pairs")
     parser.add_argument("--pairs", help="image pairs file (kapture pairsfile), instead of global features")
     parser.add_argument("--topk", type=int, default=MappingConfig.topk)
 
 
 def run(args):
-    main(args.mapping, args.out, args.keypoints, args.descriptors, args.global_features, args.pairs,
-         MappingConfig(topk=args.topk))
+    main(
+        args.mapping,
+        args.out,
+        args.keypoints,
+        args.descriptors,
+        args.global_features,
+        args.pairs,
+        MappingConfig(topk=args.topk),
+    )

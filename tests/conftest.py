@@ -42,8 +42,11 @@ def colmap():
 @pytest.fixture(scope="session")
 def vg_features(virtual_gallery):
     lf = virtual_gallery / "local_features" / "r2d2_500"
-    return dict(keypoints=lf / "keypoints", descriptors=lf / "descriptors",
-                global_features=virtual_gallery / "global_features" / "AP-GeM-LM18" / "global_features")
+    return dict(
+        keypoints=lf / "keypoints",
+        descriptors=lf / "descriptors",
+        global_features=virtual_gallery / "global_features" / "AP-GeM-LM18" / "global_features",
+    )
 
 
 @pytest.fixture(scope="session")
@@ -72,11 +75,14 @@ def vg_queries(tmp_path_factory, virtual_gallery, vg_features, vg_map):
 
 def snapshot(folder):
     """Every file below ``folder`` with its size and mtime: to check inputs are left alone."""
-    return sorted((str(p.relative_to(folder)), p.stat().st_size, p.stat().st_mtime_ns)
-                  for p in Path(folder).rglob("*"))
+    return sorted((str(p.relative_to(folder)), p.stat().st_size, p.stat().st_mtime_ns) for p in Path(folder).rglob("*"))
 
 
 def run_cli(*args):
     """Run the installed command as a user would; returns the CompletedProcess."""
-    return subprocess.run([sys.executable, "-m", "dglmapsparse", *map(str, args)],
-                          capture_output=True, text=True, env={**os.environ, "DGLBACKEND": "pytorch"})
+    return subprocess.run(
+        [sys.executable, "-m", "dglmapsparse", *map(str, args)],
+        capture_output=True,
+        text=True,
+        env={**os.environ, "DGLBACKEND": "pytorch"},
+    )

@@ -4,7 +4,6 @@ import shutil
 
 import numpy as np
 import pytest
-
 from conftest import run_cli, snapshot
 
 

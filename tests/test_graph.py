@@ -1,10 +1,10 @@
 """The map graph against what the kapture files say, read independently (tests/kapture_text.py)."""
 
+import kapture_text as kt
 import numpy as np
 import pytest
 import torch
 
-import kapture_text as kt
 from dglmapsparse import graph as G
 from dglmapsparse import kapture_io
 
@@ -104,8 +104,9 @@ def test_knn_on_small_maps_with_duplicates(n):
     import dgl
 
     loops = np.arange(n)
-    g = dgl.heterograph({G.KNN: (torch.from_numpy(np.r_[src, loops]), torch.from_numpy(np.r_[dst, loops]))},
-                        num_nodes_dict={"point": n})
+    g = dgl.heterograph(
+        {G.KNN: (torch.from_numpy(np.r_[src, loops]), torch.from_numpy(np.r_[dst, loops]))}, num_nodes_dict={"point": n}
+    )
     check_knn(g, xyz, 9)
 
 

@@ -4,10 +4,10 @@ import re
 
 import kapture
 import kapture.io.csv as kcsv
-import numpy as np
-
 import kapture_text as kt
+import numpy as np
 from conftest import run_cli
+
 from dglmapsparse import graph as G
 
 
@@ -25,7 +25,7 @@ def test_triangulated_map_is_a_consistent_kapture(vg_map, virtual_gallery):
     errors = []
     for p, _, name, kp in kt.observations(vg_map):
         fx, fy, cx, cy = (float(v) for v in image_cam[name].camera_params[2:6])
-        c = image_pose[name].transform_points(xyz[p:p + 1])[0]
+        c = image_pose[name].transform_points(xyz[p : p + 1])[0]
         uv = np.array([fx * c[0] / c[2] + cx, fy * c[1] / c[2] + cy])
         errors.append(np.linalg.norm(uv - kt.feature_array(kdir, "keypoints", name)[kp, :2]))
     assert np.median(errors) < 2.0 and np.percentile(errors, 95) < 6.0

@@ -1,10 +1,10 @@
 """The four-hop per-image subgraph: exactly image <- keypoints <- points <- kNN <- their keypoints."""
 
+import kapture_text as kt
 import numpy as np
 import pytest
 import torch
 
-import kapture_text as kt
 from dglmapsparse import graph as G
 from dglmapsparse import sampler as S
 
@@ -18,8 +18,12 @@ def vg_graph(vg_map, vg_queries, tmp_path_factory):
 
 def keypoint_node_ids(g, meta, pairs):
     """Node ids of (image name, keypoint id) observations, looked up in the graph's data."""
-    index = {(int(i), int(k)): n for n, (i, k) in enumerate(zip(g.nodes["keypoint"].data["image"].tolist(),
-                                                               g.nodes["keypoint"].data["kp_index"].tolist()))}
+    index = {
+        (int(i), int(k)): n
+        for n, (i, k) in enumerate(
+            zip(g.nodes["keypoint"].data["image"].tolist(), g.nodes["keypoint"].data["kp_index"].tolist())
+        )
+    }
     return {index[(meta["image_names"].index(img), kp)] for img, kp in pairs}
 
 
@@ -39,8 +43,9 @@ def test_image_subgraph_is_exactly_the_four_hop_neighbourhood(vg_map, vg_graph):
         # g1's and g2's blocks carry only their own relation
         assert sub.blocks[0].num_edges(G.VISIBILITY) == len(feeding)
         assert sub.blocks[1].num_edges(G.KNN) == sum(np.isin(knn_dst, list(seen)))
-        assert sum(b.num_edges(et) for b in sub.blocks[:2] for et in b.canonical_etypes) == \
-            sub.blocks[0].num_edges(G.VISIBILITY) + sub.blocks[1].num_edges(G.KNN)
+        assert sum(b.num_edges(et) for b in sub.blocks[:2] for et in b.canonical_etypes) == sub.blocks[0].num_edges(
+            G.VISIBILITY
+        ) + sub.blocks[1].num_edges(G.KNN)
         # descriptors reach g1's input through the block
         nid = sub.blocks[0].srcnodes["keypoint"].data["_ID"]
         assert torch.equal(sub.blocks[0].srcnodes["keypoint"].data["desc"], g.nodes["keypoint"].data["desc"][nid])
@@ -60,8 +65,9 @@ def test_query_set_stays_outside_the_graph(vg_map, vg_queries, vg_graph):
         expected[p] += 1
     assert g.nodes["point"].data["n_query_obs_test"].tolist() == expected.tolist()
     arrays = G.load_query_arrays(graph_dir, "test")
-    assert sorted(zip(arrays["point"].tolist(), arrays["image_names"][arrays["image"]].tolist())) == \
-        sorted((p, img) for p, _, img, _ in query_obs)
+    assert sorted(zip(arrays["point"].tolist(), arrays["image_names"][arrays["image"]].tolist())) == sorted(
+        (p, img) for p, _, img, _ in query_obs
+    )
 
 
 def test_fanouts_limit_each_hop(vg_graph):
