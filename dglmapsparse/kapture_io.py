@@ -183,7 +183,7 @@ def _read_observations(path, keypoints_type, image_names, n_points):
         raise InputError(obs_file, f"point id {bad} does not exist (the map has {n_points} points)")
     # Sorting by (image, keypoint) lets us read each feature file once, in order.
     order = np.lexsort((keypoint, image))
-    return obs_file, point[order], image[order], keypoint[order]
+    return point[order], image[order], keypoint[order]
 
 
 def _read_features(kd, path, images, image, keypoint, keypoints_type, descriptors_type, dtype):
@@ -226,9 +226,18 @@ def _read_features(kd, path, images, image, keypoint, keypoints_type, descriptor
     return xy, desc
 
 
+def _observed_features(kd, path, images, n_points, keypoints_type, descriptor_dtype):
+    """The observations of ``path`` with their keypoints' positions and descriptors."""
+    keypoints_type, descriptors_type = _feature_types(kd, path, keypoints_type)
+    point, image, keypoint = _read_observations(path, keypoints_type, images.names, n_points)
+    xy, desc = _read_features(
+        kd, path, images, image, keypoint, keypoints_type, descriptors_type, DESCRIPTOR_DTYPES[descriptor_dtype]
+    )
+    return Observations(point, image, keypoint, xy, desc), keypoints_type, descriptors_type
+
+
 def load_map(path, keypoints_type: Optional[str] = None, descriptor_dtype: str = "float16") -> KaptureMap:
     """Load a kapture SfM map: images, poses, points3d, and the keypoints observing them."""
-    dtype = DESCRIPTOR_DTYPES[descriptor_dtype]
     kd = _read_kapture(path)
     points_file = Path(path) / "reconstruction" / "points3d.txt"
     if kd.points3d is None or len(kd.points3d) == 0:
@@ -237,15 +246,15 @@ def load_map(path, keypoints_type: Optional[str] = None, descriptor_dtype: str =
     if not np.isfinite(xyz).all():
         raise InputError(points_file, "points3d contain NaN or infinite coordinates")
     images = _image_set(kd, path)
-    keypoints_type, descriptors_type = _feature_types(kd, path, keypoints_type)
-    _, point, image, keypoint = _read_observations(path, keypoints_type, images.names, len(xyz))
-    xy, desc = _read_features(kd, path, images, image, keypoint, keypoints_type, descriptors_type, dtype)
-    logger.info("map %s: %d images, %d points, %d observations", path, len(images.names), len(xyz), len(point))
+    obs, keypoints_type, descriptors_type = _observed_features(
+        kd, path, images, len(xyz), keypoints_type, descriptor_dtype
+    )
+    logger.info("map %s: %d images, %d points, %d observations", path, len(images.names), len(xyz), len(obs.point))
     return KaptureMap(
         path=str(Path(path).absolute()),
         images=images,
         points_xyz=xyz,
-        obs=Observations(point, image, keypoint, xy, desc),
+        obs=obs,
         keypoints_type=keypoints_type,
         descriptors_type=descriptors_type,
         descriptor_source_dtype=np.dtype(kd.descriptors[descriptors_type].dtype).name,
@@ -256,14 +265,11 @@ def load_localized_queries(
     path, n_map_points: int, keypoints_type: Optional[str] = None, descriptor_dtype: str = "float16"
 ) -> LocalizedQueries:
     """Load query images and their inlier 2D-3D matches to the map (map point ids)."""
-    dtype = DESCRIPTOR_DTYPES[descriptor_dtype]
     kd = _read_kapture(path)
     images = _image_set(kd, path)
-    keypoints_type, descriptors_type = _feature_types(kd, path, keypoints_type)
-    _, point, image, keypoint = _read_observations(path, keypoints_type, images.names, n_map_points)
-    xy, desc = _read_features(kd, path, images, image, keypoint, keypoints_type, descriptors_type, dtype)
-    logger.info("queries %s: %d images, %d 2D-3D matches", path, len(images.names), len(point))
-    return LocalizedQueries(str(Path(path).absolute()), images, Observations(point, image, keypoint, xy, desc))
+    obs, _, _ = _observed_features(kd, path, images, n_map_points, keypoints_type, descriptor_dtype)
+    logger.info("queries %s: %d images, %d 2D-3D matches", path, len(images.names), len(obs.point))
+    return LocalizedQueries(str(Path(path).absolute()), images, obs)
 
 
 def feature_files(kind, folder, image_name):
