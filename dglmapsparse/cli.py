@@ -8,6 +8,8 @@ from .io_utils import InputError
 
 # name -> (module, help); modules expose add_arguments(parser) and run(args)
 COMMANDS = {
+    "synth": ("synth", "write the synthetic long-term street benchmark as kapture"),
+    "plot-world": ("plot_world", "bird's-eye figure of a synthetic slice (classes, sessions)"),
     "inspect": ("kapture_io", "summarize a kapture map (and localized queries) as the graph builder reads it"),
     "triangulate": ("triangulate", "build a kapture map with kapture-localization's mapping pipeline (COLMAP)"),
     "localize-reference": ("localize_reference", "localize queries with kapture-localization's COLMAP pipeline"),

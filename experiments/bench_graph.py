@@ -17,8 +17,12 @@ from pathlib import Path
 import kapture
 import kapture.io.csv as kcsv
 import numpy as np
-from kapture.io.features import get_descriptors_fullpath, get_keypoints_fullpath, image_descriptors_to_file
-from kapture.io.features import image_keypoints_to_file
+from kapture.io.features import (
+    get_descriptors_fullpath,
+    get_keypoints_fullpath,
+    image_descriptors_to_file,
+    image_keypoints_to_file,
+)
 
 
 def write_random_map(out, n_images, n_points, n_obs, seed=0):
@@ -28,8 +32,10 @@ def write_random_map(out, n_images, n_points, n_obs, seed=0):
     per_point = rng.multinomial(n_obs - 2 * n_points, np.full(n_points, 1 / n_points)) + 2
     first = np.clip((xyz[:, 0] / 1000 * n_images).astype(int) - per_point // 2, 0, None)
     point = np.repeat(np.arange(n_points), per_point)
-    image = np.minimum(np.repeat(first, per_point) + (np.arange(len(point)) - np.repeat(np.cumsum(per_point) - per_point,
-                                                                                        per_point)), n_images - 1)
+    image = np.minimum(
+        np.repeat(first, per_point) + (np.arange(len(point)) - np.repeat(np.cumsum(per_point) - per_point, per_point)),
+        n_images - 1,
+    )
     sensors, records, poses = kapture.Sensors(), kapture.RecordsCamera(), kapture.Trajectories()
     sensors["cam0"] = kapture.Camera(kapture.CameraType.SIMPLE_PINHOLE, [640, 480, 500, 320, 240])
     names = [f"session_0/cam0/{i:06d}.png" for i in range(n_images)]
@@ -96,8 +102,10 @@ def main(n_images, n_points, n_obs, workdir=None):
     print(f"map: {n_images} images, {n_points} points, {n_obs} observations")
     for k, v in times.items():
         print(f"  {k:32s} {v:8.2f} s")
-    print(f"  peak RSS {peak_gb:.1f} GB; mean sampled subgraph: {np.mean([len(x.points) for x in subs]):.0f} points, "
-          f"{np.mean([len(x.keypoints) for x in subs]):.0f} keypoints")
+    print(
+        f"  peak RSS {peak_gb:.1f} GB; mean sampled subgraph: {np.mean([len(x.points) for x in subs]):.0f} points, "
+        f"{np.mean([len(x.keypoints) for x in subs]):.0f} keypoints"
+    )
     return times
 
 

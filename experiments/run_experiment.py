@@ -1,9 +1,13 @@
 """Experiment driver: chains the pipeline stages and writes a report into a run folder.
 
-Today the stages that exist are reading, COLMAP mapping and reference localization through
-kapture-localization, graph building and per-image sampling; the default run exercises them on
-the bundled kapture samples. The synthetic benchmark, the evaluation sweep and the baselines
-are open issues and are reported as missing rather than faked.
+    run_experiment.sh [synthetic] [--preset small] [--world-seed 0] [--out DIR] [--quick]
+    run_experiment.sh samples      the bundled kapture samples through the real pipelines
+    run_experiment.sh slice4       Extended CMU Seasons slice 4 (not implemented yet)
+
+The default generates the synthetic long-term street benchmark, builds each slice's graph with
+the paper's split (camera 0 of every slice: train; camera 1 of slice 0: val; of the others:
+test) and draws slice 0 from above. Localization, the baselines and the GNN are open issues and
+are reported as missing rather than faked. Finished stages are reused on a rerun.
 """
 
 import argparse
@@ -15,12 +19,11 @@ from pathlib import Path
 
 import numpy as np
 
-from dglmapsparse import graph, localize_reference, sampler, triangulate
+from dglmapsparse import graph, localize_reference, plot_world, sampler, synth, triangulate
 
 ROOT = Path(__file__).resolve().parents[1]
 SAMPLES = Path(os.environ.get("DGLMAPSPARSE_SAMPLES", ROOT.parent / "shared" / "data" / "kapture-samples"))
 NOT_YET = [
-    "synthetic long-term street benchmark (`dglmapsparse synth`)",
     "sparsified kapture export and recall-vs-#kpts evaluation",
     "K-Cover ILP labels and the Random / ILP(map) / ILP(query) baselines",
     "the GNN and its training",
@@ -122,22 +125,70 @@ def samples_run(out: Path):
     print(f"report: {out / 'report.md'}")
 
 
+def synthetic_run(out: Path, preset: str, world_seed: int):
+    timings = {}
+    world = out / "world"
+    stage(f"synth --preset {preset} --seed {world_seed}", world, lambda: synth.main(preset, world_seed, world), timings)
+    info = json.loads((world / "world.json").read_text())
+    slices = sorted(info["slices"])
+    report = [f"# dglmapsparse: synthetic benchmark, preset {preset}, world seed {world_seed}", ""]
+    report += [
+        "| slice | map images | query images | map points | map kpts | split of camera 1 |",
+        "|---|---|---|---|---|---|",
+    ]
+    for k, name in enumerate(slices):
+        held_out = "val" if k == 0 and len(slices) > 1 else "test"
+        stage(
+            f"graph {name}",
+            out / "graphs" / name,
+            lambda: graph.main(world / name / "map", out / "graphs" / name, splits=["cam0=train", f"cam1={held_out}"]),
+            timings,
+        )
+        s = info["slices"][name]
+        report.append(
+            f"| {name} | {s['n_map_images']} | {s['n_query_images']} | {s['n_map_points']} | "
+            f"{s['n_map_observations']} | {held_out} |"
+        )
+    report += [
+        "",
+        "Mean map observations per point, by (hidden) class — what the map's history says:",
+        "",
+        "| slice | " + " | ".join(synth.CLASSES) + " |",
+        "|---" * (len(synth.CLASSES) + 1) + "|",
+    ]
+    for name in slices:
+        mean = info["slices"][name]["mean_map_obs_per_class"]
+        report.append(f"| {name} | " + " | ".join(f"{mean[c]:.1f}" for c in synth.CLASSES) + " |")
+    figure = out / f"{slices[0]}_from_above.png"
+    if not figure.exists():
+        plot_world.main(world / slices[0], figure)
+    report += ["", f"![{slices[0]} from above]({figure.name})", ""]
+    report += ["## Stage times (s)", ""] + [f"- {k}: {v:.1f}" for k, v in timings.items()] + [""]
+    report += ["## Not there yet", ""] + [f"- {x}" for x in NOT_YET] + [""]
+    (out / "report.md").write_text("\n".join(report))
+    print("\n".join(report))
+    print(f"report: {out / 'report.md'}")
+
+
 def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("dataset", nargs="?", default="default", choices=["default", "samples", "slice4"])
-    parser.add_argument("--out", type=Path, help="run folder (default: runs/<dataset>)")
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("dataset", nargs="?", default="synthetic", choices=["synthetic", "samples", "slice4"])
+    parser.add_argument("--preset", default="small", choices=sorted(synth.PRESETS))
+    parser.add_argument("--world-seed", type=int, default=0)
+    parser.add_argument("--quick", action="store_true", help="the tiny preset")
+    parser.add_argument("--out", type=Path, help="run folder (default: runs/<dataset>[-<preset>-<seed>])")
     args = parser.parse_args(argv)
     if args.dataset == "slice4":
         sys.exit("run_experiment: the Extended CMU Seasons pipeline (slice4) is not implemented yet")
-    if args.dataset == "default":
-        print(
-            "run_experiment: the embedded default (synthetic benchmark + baselines) is not implemented yet;\n"
-            "running the stages that exist on the bundled kapture samples instead. Missing:\n  - "
-            + "\n  - ".join(NOT_YET)
-        )
-    out = (args.out or ROOT / "runs" / "samples").absolute()
+    if args.dataset == "samples":
+        out = (args.out or ROOT / "runs" / "samples").absolute()
+        out.mkdir(parents=True, exist_ok=True)
+        return samples_run(out)
+    preset = "tiny" if args.quick else args.preset
+    print("run_experiment: not implemented yet, so not run:\n  - " + "\n  - ".join(NOT_YET))
+    out = (args.out or ROOT / "runs" / f"synthetic-{preset}-{args.world_seed}").absolute()
     out.mkdir(parents=True, exist_ok=True)
-    samples_run(out)
+    synthetic_run(out, preset, args.world_seed)
 
 
 if __name__ == "__main__":

@@ -1,0 +1,571 @@
+"""A synthetic long-term street benchmark, written as real kapture (the embedded default).
+
+The paper's problem in a street one can generate offline: a map from six old sessions, queries
+from six new ones whose appearance changed, two cameras looking at the two sides of the street.
+What makes the problem hard for ILP(map) is built into the world's physics, after the probe in
+``shared/notes/synthetic-world-probe.md``: what the map saw most is what changes.
+
+- Facades and poles are *stable*: present in every session, descriptors that stay close.
+  Facade texture is poorer (detected with probability 0.35) and tree crowns hide it in the
+  leafy mapping seasons, so the map observes it less often.
+- Foliage is texture-rich (detected with probability 1.0) and well observed in the leafy
+  mapping seasons, but its descriptors drift strongly from season to season and most leaves are
+  gone in winter.
+- Ground texture is seen by many consecutive frames (up to 12 m away), so its observation
+  counts are high, but its descriptors are near-duplicates of a few prototypes: ambiguous.
+- Parked cars are transient: each car exists in one session only.
+
+Each slice is written as ``SLICE/map`` (sessions 0-5: sensors, poses, R2D2-like float32 x 128
+keypoints/descriptors, points3d = mapping points detected at least twice, with position noise,
+and their observations), ``SLICE/query`` (sessions 6-11 with ground-truth poses in
+``sensors/trajectories.txt``, where kapture-localization's evaluation reads them), pose-based
+image pairs ``SLICE/pairs_query_map.txt`` and ``SLICE/pairs_map.txt``, and ``SLICE/truth/``: each
+point's class and lifetime, which only analysis and plots may read.
+"""
+
+import argparse
+import json
+import logging
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Dict, Optional, Tuple
+
+import numpy as np
+
+from .io_utils import InputError, atomic_dir
+
+logger = logging.getLogger(__name__)
+
+CLASSES = ("facade", "pole", "foliage", "ground", "car")
+FACADE, POLE, FOLIAGE, GROUND, CAR = range(len(CLASSES))
+DIM = 128
+
+
+@dataclass(frozen=True)
+class Season:
+    leaves: float  # share of foliage points present
+    texture: int  # foliage appearance: seasons sharing it share leaf descriptors
+    crown_opacity: float  # chance that a tree crown hides what lies behind it
+    ground: float  # ground detectability (snow hides it in winter)
+
+
+SEASONS = {
+    "summer": Season(1.0, 0, 0.9, 1.0),
+    "late_summer": Season(1.0, 0, 0.85, 1.0),
+    "autumn": Season(0.9, 1, 0.7, 1.0),
+    "winter": Season(0.1, 2, 0.1, 0.3),
+    "spring": Season(0.6, 3, 0.5, 1.0),
+}
+
+
+@dataclass
+class WorldConfig:
+    street_length: float = 200.0  # m, per slice
+    frame_spacing: float = 2.0  # m between consecutive frames of a session
+    map_seasons: Tuple[str, ...] = ("summer", "summer", "late_summer", "summer", "late_summer", "summer")
+    query_seasons: Tuple[str, ...] = ("autumn", "autumn", "winter", "winter", "spring", "winter")
+    # cameras: one looking at each side of the street (cam0: +y, cam1: -y)
+    width: int = 640
+    height: int = 480
+    focal: float = 500.0
+    cam_height: float = 1.6
+    lane_offset: float = 1.5
+    lane_jitter: float = 0.4
+    yaw_jitter_deg: float = 4.0
+    pitch_deg: float = 8.0  # looking slightly up, at the facades
+    max_range: float = 40.0
+    ground_range: float = 12.0  # ground texture is resolvable only this close
+    pixel_noise: float = 0.7
+    map_position_noise: float = 0.03  # m, on triangulated map points
+    # structure (densities in points per m^2 or per m)
+    facade_setback: Tuple[float, float] = (12.0, 20.0)
+    building_width: Tuple[float, float] = (8.0, 30.0)
+    building_height: Tuple[float, float] = (6.0, 16.0)
+    facade_density: float = 0.5
+    pole_spacing: float = 15.0
+    pole_offset: float = 6.0
+    pole_height: float = 6.0
+    pole_density: float = 3.0
+    tree_spacing: float = 11.0
+    tree_offset: float = 8.0
+    crown_height: float = 5.5
+    crown_radius: Tuple[float, float] = (2.2, 3.2)
+    crown_points: int = 160
+    ground_density: float = 0.25
+    ground_halfwidth: float = 10.0
+    ground_prototypes: int = 12
+    parking_spacing: float = 6.0
+    parking_offset: float = 4.0
+    parking_occupancy: float = 0.5
+    car_points: int = 40
+    # detection probability and descriptor behaviour per class
+    detect: Dict[str, float] = field(
+        default_factory=lambda: dict(facade=0.35, pole=0.5, foliage=1.0, ground=0.9, car=0.8)
+    )
+    desc_noise: float = 0.25  # norm of the per-observation descriptor perturbation
+    ground_spread: float = 0.15  # a ground point's own part around its prototype
+    season_drift: float = 1.2  # norm of foliage's per-texture change (about 50-60 degrees)
+    distractor_ratio: float = 0.15  # unmatched keypoints per detected one
+
+
+@dataclass
+class Preset:
+    n_slices: int
+    world: WorldConfig
+
+
+PRESETS = {
+    "tiny": Preset(1, WorldConfig(street_length=24.0, frame_spacing=4.0)),
+    "small": Preset(3, WorldConfig()),
+    # the paper's appendix table for one CMU slice: ~1,400 map images, 420k points, 2.8M kpts
+    "paper": Preset(
+        1,
+        WorldConfig(
+            street_length=234.0,
+            facade_density=14.0,
+            crown_points=4500,
+            ground_density=7.0,
+            pole_density=84.0,
+            car_points=1100,
+            # CMU maps hold many short tracks (6.7 observations per point in the paper's table)
+            detect=dict(facade=0.14, pole=0.2, foliage=0.41, ground=0.37, car=0.33),
+        ),
+    ),
+}
+
+
+# ---------------------------------------------------------------------------------------------
+# the world
+
+
+@dataclass
+class World:
+    xyz: np.ndarray  # (N, 3)
+    cls: np.ndarray  # (N,) index into CLASSES
+    alive: np.ndarray  # (N, n_sessions) bool: present in that session
+    base: np.ndarray  # (N, DIM) float32 unit descriptors
+    crowns: np.ndarray  # (T, 4) centre xyz, radius
+    own_crown: np.ndarray  # (N,) crown index of foliage points, -1 otherwise
+    seasons: Tuple[str, ...]
+
+
+def _unit(x):
+    return (x / np.linalg.norm(x, axis=-1, keepdims=True)).astype(np.float32)
+
+
+def _along(rng, length, spacing):
+    """Positions every ``spacing`` m (jittered) along the street."""
+    x = np.arange(spacing / 2, length, spacing)
+    return x + rng.uniform(-0.25, 0.25, len(x)) * spacing
+
+
+def make_world(conf: WorldConfig, rng) -> World:
+    seasons = tuple(conf.map_seasons) + tuple(conf.query_seasons)
+    n_sessions = len(seasons)
+    parts = []  # (xyz, cls, alive or None, own_crown)
+    crowns = []
+    for side in (1.0, -1.0):
+        # facades: buildings side by side, each at its own setback
+        x0 = 0.0
+        while x0 < conf.street_length:
+            w = rng.uniform(*conf.building_width)
+            h = rng.uniform(*conf.building_height)
+            y = side * rng.uniform(*conf.facade_setback)
+            n = rng.poisson(conf.facade_density * w * h)
+            xs = rng.uniform(x0, min(x0 + w, conf.street_length), n)
+            parts.append((np.c_[xs, np.full(n, y), rng.uniform(0, h, n)], FACADE, None, -1))
+            x0 += w
+        for x in _along(rng, conf.street_length, conf.pole_spacing):
+            n = rng.poisson(conf.pole_density * conf.pole_height)
+            p = np.c_[np.full(n, x), np.full(n, side * conf.pole_offset), rng.uniform(0, conf.pole_height, n)]
+            parts.append((p + rng.normal(0, 0.05, p.shape) * [1, 1, 0], POLE, None, -1))
+        for x in _along(rng, conf.street_length, conf.tree_spacing):
+            r = rng.uniform(*conf.crown_radius)
+            c = np.array([x, side * (conf.tree_offset + rng.uniform(-0.5, 0.5)), conf.crown_height])
+            crowns.append(np.r_[c, r])
+            d = _unit(rng.normal(size=(conf.crown_points, 3))).astype(np.float64)
+            p = c + d * r * rng.uniform(0.85, 1.0, (conf.crown_points, 1))
+            parts.append((p, FOLIAGE, None, len(crowns) - 1))
+            # the trunk is wood: as stable as a pole
+            n = rng.poisson(conf.pole_density * (conf.crown_height - r))
+            parts.append(
+                (np.c_[np.full(n, x), np.full(n, c[1]), rng.uniform(0, conf.crown_height - r, n)], POLE, None, -1)
+            )
+        # parked cars, a new set in every session
+        for x in _along(rng, conf.street_length, conf.parking_spacing):
+            for s in range(n_sessions):
+                if rng.random() < conf.parking_occupancy:
+                    n = conf.car_points
+                    p = np.c_[
+                        x + rng.uniform(-2.2, 2.2, n),
+                        np.full(n, side * (conf.parking_offset - 0.9)),
+                        rng.uniform(0.3, 1.5, n),
+                    ]
+                    alive = np.zeros(n_sessions, bool)
+                    alive[s] = True
+                    parts.append((p, CAR, alive, -1))
+    n = rng.poisson(conf.ground_density * conf.street_length * 2 * conf.ground_halfwidth)
+    g = np.c_[
+        rng.uniform(0, conf.street_length, n),
+        rng.uniform(-conf.ground_halfwidth, conf.ground_halfwidth, n),
+        np.zeros(n),
+    ]
+    parts.append((g, GROUND, None, -1))
+
+    xyz = np.concatenate([p[0] for p in parts])
+    cls = np.concatenate([np.full(len(p[0]), p[1]) for p in parts]).astype(np.int64)
+    own_crown = np.concatenate([np.full(len(p[0]), p[3]) for p in parts]).astype(np.int64)
+    alive = np.ones((len(xyz), n_sessions), bool)
+    offset = 0
+    for p, c, a, _ in parts:
+        if a is not None:
+            alive[offset : offset + len(p)] = a
+        offset += len(p)
+    # foliage lifetime: each leaf point is present in a season with that season's leaf share
+    leaves = np.array([SEASONS[s].leaves for s in seasons])
+    is_leaf = cls == FOLIAGE
+    alive[is_leaf] = rng.random((is_leaf.sum(), n_sessions)) < leaves
+
+    base = _unit(rng.normal(size=(len(xyz), DIM)))
+    is_ground = cls == GROUND
+    prototypes = _unit(rng.normal(size=(conf.ground_prototypes, DIM)))
+    own = _unit(rng.normal(size=(is_ground.sum(), DIM)))
+    base[is_ground] = _unit(
+        prototypes[rng.integers(0, conf.ground_prototypes, is_ground.sum())] + conf.ground_spread * own
+    )
+    return World(xyz, cls, alive, base, np.array(crowns).reshape(-1, 4), own_crown, seasons)
+
+
+# ---------------------------------------------------------------------------------------------
+# cameras and what they see
+
+
+def rotation(yaw, pitch, side):
+    """World-to-camera rotation of a camera looking at the street side ``side`` (+1: +y)."""
+    fwd = np.array([np.sin(yaw) * side, side * np.cos(yaw) * np.cos(pitch), np.sin(pitch)])
+    fwd /= np.linalg.norm(fwd)
+    right = np.cross(fwd, [0.0, 0.0, 1.0])
+    right /= np.linalg.norm(right)
+    down = np.cross(fwd, right)
+    return np.stack([right, down, fwd])
+
+
+def session_cameras(conf: WorldConfig, rng):
+    """(centre, R_world_to_cam, camera index) of every frame of one session."""
+    x = np.arange(conf.frame_spacing / 2, conf.street_length, conf.frame_spacing)
+    x = x + rng.uniform(-0.3, 0.3, len(x)) * conf.frame_spacing
+    lane = conf.lane_offset * rng.choice([-1, 1]) + rng.normal(0, conf.lane_jitter)
+    frames = []
+    for xi in x:
+        centre = np.array([xi, lane + rng.normal(0, 0.1), conf.cam_height])
+        for cam, side in enumerate((1.0, -1.0)):
+            yaw = np.deg2rad(rng.normal(0, conf.yaw_jitter_deg))
+            frames.append((centre, rotation(yaw, np.deg2rad(conf.pitch_deg), side), cam))
+    return frames
+
+
+def _occluded_by_crowns(world, centre, idx, opacity, rng):
+    """Which of the points ``idx`` a tree crown hides from ``centre`` (ray-sphere tests)."""
+    if len(world.crowns) == 0 or opacity <= 0:
+        return np.zeros(len(idx), bool)
+    c, r = world.crowns[:, :3], world.crowns[:, 3]
+    d = world.xyz[idx] - centre
+    length = np.linalg.norm(d, axis=1)
+    u = d / length[:, None]
+    oc = c - centre  # (T, 3)
+    t = u @ oc.T  # (n, T) distance along the ray to the crown centre's foot
+    dist2 = (oc**2).sum(1)[None, :] - t**2
+    crosses = (dist2 < r[None, :] ** 2) & (t > 0) & (t < length[:, None] - r[None, :] * 0.5)
+    crosses[np.arange(len(idx)), np.maximum(world.own_crown[idx], 0)] &= world.own_crown[idx] < 0
+    # leaves are seen through the gaps of their own crown, but not through other crowns
+    hidden = crosses.any(1) & (rng.random(len(idx)) < opacity)
+    return hidden
+
+
+def detect(world, tree, conf: WorldConfig, centre, R, session, rng):
+    """World ids and pixel positions of the points this camera detects."""
+    season = SEASONS[world.seasons[session]]
+    idx = np.array(tree.query_ball_point(centre, conf.max_range), dtype=np.int64)
+    idx = idx[world.alive[idx, session]] if len(idx) else idx
+    pc = (world.xyz[idx] - centre) @ R.T
+    front = pc[:, 2] > 0.5
+    idx, pc = idx[front], pc[front]
+    uv = conf.focal * pc[:, :2] / pc[:, 2:3] + [conf.width / 2, conf.height / 2]
+    inside = (uv[:, 0] >= 0) & (uv[:, 0] < conf.width) & (uv[:, 1] >= 0) & (uv[:, 1] < conf.height)
+    idx, pc, uv = idx[inside], pc[inside], uv[inside]
+    cls = world.cls[idx]
+    rng_dist = np.linalg.norm(pc, axis=1)
+    p = np.array([conf.detect[c] for c in CLASSES])[cls]
+    p = np.where(cls == GROUND, p * season.ground * (rng_dist < conf.ground_range), p)
+    keep = rng.random(len(idx)) < p
+    keep[keep] &= ~_occluded_by_crowns(world, centre, idx[keep], season.crown_opacity, rng)
+    uv = uv[keep] + rng.normal(0, conf.pixel_noise, (keep.sum(), 2))
+    return idx[keep], uv.astype(np.float32), rng_dist[keep]
+
+
+def observed_descriptors(world, ids, session, textures, conf: WorldConfig, rng):
+    """Per-observation descriptors: the point's own, its season's for foliage, plus noise."""
+    d = world.base[ids].copy()
+    leaf = world.cls[ids] == FOLIAGE
+    if leaf.any():
+        row, by_texture = textures
+        d[leaf] = by_texture[SEASONS[world.seasons[session]].texture][row[ids[leaf]]]
+    return _unit(d + conf.desc_noise / np.sqrt(DIM) * rng.normal(size=d.shape))
+
+
+def foliage_textures(world, conf: WorldConfig, seed):
+    """Leaf descriptors per texture id: (rows by world id, descriptors of the leaves only)."""
+    leaf = np.flatnonzero(world.cls == FOLIAGE)
+    row = np.full(len(world.xyz), -1)
+    row[leaf] = np.arange(len(leaf))
+    out = {}
+    for texture in sorted({SEASONS[s].texture for s in world.seasons}):
+        rng = np.random.default_rng([seed, 7919, texture])
+        drift = rng.normal(size=(len(leaf), DIM)) / np.sqrt(DIM)
+        out[texture] = _unit(world.base[leaf] + conf.season_drift * drift) if texture else world.base[leaf]
+    return row, out
+
+
+# ---------------------------------------------------------------------------------------------
+# writing kapture
+
+
+def _pose(centre, R):
+    import kapture
+    import quaternion
+
+    return kapture.PoseTransform(r=quaternion.from_rotation_matrix(R), t=-R @ centre)
+
+
+def _pairs(names_a, centres_a, cams_a, names_b, centres_b, cams_b, k, exclude_self=False):
+    """Pose-based retrieval: each image of A with the k nearest images of B of the same camera."""
+    from scipy.spatial import cKDTree
+
+    lines = []
+    for cam in np.unique(cams_a):
+        ia, ib = np.flatnonzero(cams_a == cam), np.flatnonzero(cams_b == cam)
+        kk = min(k + exclude_self, len(ib))
+        dist, nn = cKDTree(centres_b[ib]).query(centres_a[ia], k=kk)
+        dist, nn = dist.reshape(len(ia), kk), nn.reshape(len(ia), kk)
+        for row, a in enumerate(ia):
+            pairs = [
+                (ib[j], d) for j, d in zip(nn[row], dist[row]) if not (exclude_self and names_b[ib[j]] == names_a[a])
+            ]
+            lines += [f"{names_a[a]}, {names_b[b]}, {1.0 / (1.0 + d):.6f}" for b, d in pairs[:k]]
+    return "# kapture format: 1.1\n# query_image, map_image, score\n" + "\n".join(lines) + "\n"
+
+
+def _write_session_images(folder, world, tree, conf, sessions, seed, textures, records, poses, on_image):
+    """Detect and write keypoints/descriptors image by image (streamed: nothing kept but ids)."""
+    from kapture.io.features import (
+        get_descriptors_fullpath,
+        get_keypoints_fullpath,
+        image_descriptors_to_file,
+        image_keypoints_to_file,
+    )
+
+    meta = []
+    for s in sessions:
+        cam_rng = np.random.default_rng([seed, 1, s])
+        for f, (centre, R, cam) in enumerate(session_cameras(conf, cam_rng)):
+            name = f"session_{s:02d}/cam{cam}/{f // 2:06d}.png"
+            ts = s * 1_000_000 + f // 2
+            rng = np.random.default_rng([seed, 2, s, f])
+            ids, uv, depth = detect(world, tree, conf, centre, R, s, rng)
+            desc = observed_descriptors(world, ids, s, textures, conf, rng)
+            n_extra = rng.poisson(conf.distractor_ratio * len(ids))
+            extra_uv = rng.uniform([0, 0], [conf.width, conf.height], (n_extra, 2)).astype(np.float32)
+            order = rng.permutation(len(ids) + n_extra)  # keypoint files are not sorted by kind
+            kps = np.r_[np.c_[uv, 4.0 + 20.0 / depth], np.c_[extra_uv, rng.uniform(2, 8, n_extra)]][order]
+            descs = np.r_[desc, _unit(rng.normal(size=(n_extra, DIM)))][order]
+            kp_of_det = np.argsort(order)[: len(ids)]
+            for kind, path, arr, write in (
+                (
+                    "kpt",
+                    get_keypoints_fullpath("r2d2", str(folder), name),
+                    kps.astype(np.float32),
+                    image_keypoints_to_file,
+                ),
+                (
+                    "desc",
+                    get_descriptors_fullpath("r2d2", str(folder), name),
+                    descs.astype(np.float32),
+                    image_descriptors_to_file,
+                ),
+            ):
+                Path(path).parent.mkdir(parents=True, exist_ok=True)
+                write(path, arr)
+            records[ts, f"cam{cam}"] = name
+            poses[ts, f"cam{cam}"] = _pose(centre, R)
+            meta.append((name, centre, cam, s))
+            on_image(name, ids, kp_of_det)
+    return meta
+
+
+def _kapture_skeleton(names):
+    import kapture
+
+    sensors = kapture.Sensors()
+    return sensors, kapture.RecordsCamera(), kapture.Trajectories(), set(names)
+
+
+def generate_slice(out, conf: WorldConfig, seed: int, pairs_k: int = 10):
+    """Write one slice (map, query, pairs, truth) into the fresh folder ``out``."""
+    import kapture
+    import kapture.io.csv as kcsv
+    from scipy.spatial import cKDTree
+
+    out = Path(out)
+    world = make_world(conf, np.random.default_rng([seed, 0]))
+    tree = cKDTree(world.xyz)
+    textures = foliage_textures(world, conf, seed)
+    n_map = len(conf.map_seasons)
+    sensors = kapture.Sensors()
+    for cam in (0, 1):
+        sensors[f"cam{cam}"] = kapture.Camera(
+            kapture.CameraType.PINHOLE,
+            [conf.width, conf.height, conf.focal, conf.focal, conf.width / 2, conf.height / 2],
+            name=f"camera looking at the {'left' if cam == 0 else 'right'} side",
+        )
+
+    # Map sessions: write features now, remember which keypoint saw which world point.
+    map_dir = out / "map"
+    records, poses = kapture.RecordsCamera(), kapture.Trajectories()
+    seen = []  # (world id, image name, keypoint index) arrays per image
+
+    def remember(name, ids, kp):
+        seen.append((name, ids, kp))
+
+    map_meta = _write_session_images(map_dir, world, tree, conf, range(n_map), seed, textures, records, poses, remember)
+    world_ids = np.concatenate([ids for _, ids, _ in seen])
+    counts = np.bincount(world_ids, minlength=len(world.xyz))
+    in_map = np.flatnonzero(counts >= 2)  # triangulable: seen at least twice
+    map_row = np.full(len(world.xyz), -1)
+    map_row[in_map] = np.arange(len(in_map))
+    observations = kapture.Observations()
+    for name, ids, kp in seen:
+        rows = map_row[ids]
+        for r, k in zip(rows[rows >= 0].tolist(), kp[rows >= 0].tolist()):
+            observations.add(r, "r2d2", name, k)
+    rng = np.random.default_rng([seed, 3])
+    xyz_map = world.xyz[in_map] + rng.normal(0, conf.map_position_noise, (len(in_map), 3))
+    map_names = [m[0] for m in map_meta]
+    kd = kapture.Kapture(
+        sensors=sensors,
+        records_camera=records,
+        trajectories=poses,
+        keypoints={"r2d2": kapture.Keypoints("r2d2", np.float32, 3, set(map_names))},
+        descriptors={"r2d2": kapture.Descriptors("r2d2", np.float32, DIM, "r2d2", "L2", set(map_names))},
+        points3d=kapture.Points3d(np.c_[xyz_map, np.full((len(in_map), 3), 128.0)]),
+        observations=observations,
+    )
+    kcsv.kapture_to_dir(str(map_dir), kd)
+    (map_dir / "sensors" / "records_data").mkdir(parents=True, exist_ok=True)  # COLMAP checks it exists
+
+    # Query sessions: features and ground-truth poses, no reconstruction.
+    query_dir = out / "query"
+    q_records, q_poses = kapture.RecordsCamera(), kapture.Trajectories()
+    query_meta = _write_session_images(
+        query_dir,
+        world,
+        tree,
+        conf,
+        range(n_map, len(world.seasons)),
+        seed,
+        textures,
+        q_records,
+        q_poses,
+        lambda *a: None,
+    )
+    q_names = [m[0] for m in query_meta]
+    kq = kapture.Kapture(
+        sensors=sensors,
+        records_camera=q_records,
+        trajectories=q_poses,
+        keypoints={"r2d2": kapture.Keypoints("r2d2", np.float32, 3, set(q_names))},
+        descriptors={"r2d2": kapture.Descriptors("r2d2", np.float32, DIM, "r2d2", "L2", set(q_names))},
+    )
+    kcsv.kapture_to_dir(str(query_dir), kq)
+    (query_dir / "sensors" / "records_data").mkdir(parents=True, exist_ok=True)
+
+    def arrays(meta):
+        return [m[0] for m in meta], np.array([m[1] for m in meta]), np.array([m[2] for m in meta])
+
+    mn, mc, mcam = arrays(map_meta)
+    qn, qc, qcam = arrays(query_meta)
+    (out / "pairs_query_map.txt").write_text(_pairs(qn, qc, qcam, mn, mc, mcam, pairs_k))
+    (out / "pairs_map.txt").write_text(_pairs(mn, mc, mcam, mn, mc, mcam, 5, exclude_self=True))
+
+    truth = out / "truth"
+    truth.mkdir()
+    np.savez_compressed(
+        truth / "world.npz",
+        xyz=world.xyz,
+        cls=world.cls,
+        alive=world.alive,
+        crowns=world.crowns,
+        map_point_world_id=in_map,
+        map_obs_count=counts[in_map],
+    )
+    (truth / "README.txt").write_text(
+        "Ground truth of the synthetic world, for analysis and plots only: no method may read it.\n"
+        f"classes: {list(CLASSES)}; alive[point, session]; map_point_world_id[map point row] = world id\n"
+    )
+    return dict(
+        n_world_points=len(world.xyz),
+        n_map_points=len(in_map),
+        n_map_images=len(mn),
+        n_query_images=len(qn),
+        n_map_observations=int((map_row[world_ids] >= 0).sum()),
+        map_points_per_class={c: int((world.cls[in_map] == i).sum()) for i, c in enumerate(CLASSES)},
+        mean_map_obs_per_class={
+            c: float(counts[in_map][world.cls[in_map] == i].mean()) if (world.cls[in_map] == i).any() else 0.0
+            for i, c in enumerate(CLASSES)
+        },
+    )
+
+
+def main(preset="tiny", seed=0, out="data/synthetic", triangulate=False, overrides=None):
+    """Write every slice of a preset into ``out`` (atomically) and a world.json describing it."""
+    if preset not in PRESETS:
+        raise InputError(preset, f"unknown preset; choose from {sorted(PRESETS)}")
+    p = PRESETS[preset]
+    conf = replace(p.world, **(overrides or {}))
+    for s in tuple(conf.map_seasons) + tuple(conf.query_seasons):
+        if s not in SEASONS:
+            raise InputError(s, f"unknown season; choose from {sorted(SEASONS)}")
+    summary = {}
+    with atomic_dir(out) as tmp:
+        for k in range(p.n_slices):
+            slice_dir = tmp / f"slice{k}"
+            summary[f"slice{k}"] = generate_slice(slice_dir, conf, seed * 1000 + k)
+            if triangulate:
+                from . import triangulate as tri
+
+                tri.main(slice_dir / "map", slice_dir / "map_colmap", pairs=slice_dir / "pairs_map.txt")
+            logger.info("slice %d: %s", k, summary[f"slice{k}"])
+        (tmp / "world.json").write_text(
+            json.dumps(dict(preset=preset, seed=seed, config=asdict(conf), slices=summary), indent=1)
+        )
+    for name, s in summary.items():
+        print(
+            f"{out}/{name}: {s['n_map_images']} map images, {s['n_query_images']} query images, "
+            f"{s['n_map_points']} map points, {s['n_map_observations']} map observations; "
+            f"map points per class {s['map_points_per_class']}"
+        )
+    return summary
+
+
+def add_arguments(parser: argparse.ArgumentParser):
+    parser.add_argument("--preset", choices=sorted(PRESETS), default="tiny")
+    parser.add_argument("--seed", type=int, default=0, help="world seed: same seed, byte-identical output")
+    parser.add_argument("--out", required=True, help="output folder (one sub-folder per slice)")
+    parser.add_argument(
+        "--triangulate",
+        action="store_true",
+        help="also triangulate each slice's map with kapture-localization + COLMAP (SLICE/map_colmap)",
+    )
+
+
+def run(args):
+    main(args.preset, args.seed, args.out, args.triangulate)
