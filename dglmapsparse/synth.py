@@ -402,13 +402,6 @@ def _write_session_images(folder, world, tree, conf, sessions, seed, textures, r
     return meta
 
 
-def _kapture_skeleton(names):
-    import kapture
-
-    sensors = kapture.Sensors()
-    return sensors, kapture.RecordsCamera(), kapture.Trajectories(), set(names)
-
-
 def generate_slice(out, conf: WorldConfig, seed: int, pairs_k: int = 10):
     """Write one slice (map, query, pairs, truth) into the fresh folder ``out``."""
     import kapture
