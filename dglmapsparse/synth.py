@@ -122,13 +122,13 @@ PRESETS = {
         1,
         WorldConfig(
             street_length=234.0,
-            facade_density=14.0,
-            crown_points=4500,
-            ground_density=7.0,
-            pole_density=84.0,
-            car_points=1100,
+            facade_density=19.0,
+            crown_points=6100,
+            ground_density=9.5,
+            pole_density=115.0,
+            car_points=1500,
             # CMU maps hold many short tracks (6.7 observations per point in the paper's table)
-            detect=dict(facade=0.14, pole=0.2, foliage=0.41, ground=0.37, car=0.33),
+            detect=dict(facade=0.10, pole=0.15, foliage=0.30, ground=0.27, car=0.25),
         ),
     ),
 }

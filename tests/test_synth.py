@@ -111,3 +111,46 @@ def test_kapture_localization_mapping_runs_on_tiny(tmp_path, colmap):
     n = kt.n_points3d(tri)
     assert n > 0.3 * summary["n_map_points"], (n, summary["n_map_points"])
     assert kapture_io.load_map(tri).obs.point.size > 2 * n
+
+
+def test_kapture_localization_localizes_the_queries_on_the_full_map(tiny, tmp_path):
+    """The generated data is what kapture-localization's pycolmap pipeline expects."""
+    import re
+
+    from dglmapsparse.io_utils import run_tool, script_path
+
+    s, log = tiny / "slice0", tmp_path / "log.txt"
+    pairs = s / "pairs_query_map.txt"
+
+    def step(name, *args):
+        import sys
+
+        run_tool([sys.executable, script_path(name), *map(str, args)], log)
+
+    step("kapture_merge.py", "-i", s / "map", s / "query", "-o", tmp_path / "merged", "--image_transfer", "skip")
+    step("kapture_compute_matches.py", "-i", tmp_path / "merged", "--pairsfile-path", pairs)
+    step(
+        "kapture_pycolmap_localize.py",
+        "-i",
+        tmp_path / "merged",
+        "--query",
+        s / "query",
+        "-o",
+        tmp_path / "out",
+        "--pairsfile-path",
+        pairs,
+    )
+    step(
+        "kapture_evaluate.py",
+        "-i",
+        tmp_path / "out",
+        "--labels",
+        "pycolmap",
+        "-gt",
+        s / "query",
+        "-o",
+        tmp_path / "eval",
+    )
+    stats = (tmp_path / "eval" / "stats.txt").read_text()
+    recall = float(re.search(r"\(5\.0m, 10\.0 deg\): ([\d.]+)%", stats).group(1)) / 100
+    assert recall >= 0.8, stats
