@@ -85,7 +85,22 @@ def _session_name(image_name):
     return image_name.split("/", 1)[0] if "/" in image_name else ""
 
 
-def _read_kapture(path):
+STRUCTURE_ONLY = [
+    kapture.Keypoints,
+    kapture.Descriptors,
+    kapture.GlobalFeatures,
+    kapture.Matches,
+    kapture.Points3d,
+    kapture.Observations,
+]
+
+
+def read_structure(path):
+    """A kapture's sensors, rigs, poses and records: none of its features or reconstruction."""
+    return _read_kapture(path, STRUCTURE_ONLY)
+
+
+def _read_kapture(path, skip=(kapture.Observations, kapture.Matches, kapture.GlobalFeatures)):
     path = Path(path)
     if not path.is_dir():
         raise InputError(path, "not a folder")
@@ -97,9 +112,7 @@ def _read_kapture(path):
         with warnings.catch_warnings():
             # an empty points3d.txt makes numpy warn; we report it ourselves, in one line
             warnings.filterwarnings("ignore", message="loadtxt: input contained no data")
-            return kcsv.kapture_from_dir(
-                str(path), skip_list=[kapture.Observations, kapture.Matches, kapture.GlobalFeatures]
-            )
+            return kcsv.kapture_from_dir(str(path), skip_list=list(skip))
     except Exception as e:  # kapture raises asserts/ValueErrors with no file name
         raise InputError(path, f"kapture could not read it: {type(e).__name__}: {e}") from e
 

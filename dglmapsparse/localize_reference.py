@@ -21,7 +21,7 @@ import kapture.io.csv as kcsv
 import numpy as np
 
 from .io_utils import InputError, atomic_dir, run_tool, script_path
-from .kapture_io import feature_type, write_kapture
+from .kapture_io import feature_type, read_structure, write_kapture
 
 logger = logging.getLogger(__name__)
 
@@ -44,21 +44,9 @@ def main(
         raise InputError(
             map_dir, "no COLMAP model (colmap/reconstruction): build the map with `dglmapsparse triangulate`"
         )
-    if not (query / "sensors" / "sensors.txt").is_file():
-        raise InputError(query, "not a kapture folder (no sensors/sensors.txt)")
     if not global_features and not pairs:
         raise InputError(query, "need --global-features or --pairs to choose image pairs")
-    base = kcsv.kapture_from_dir(
-        str(query),
-        skip_list=[
-            kapture.Keypoints,
-            kapture.Descriptors,
-            kapture.GlobalFeatures,
-            kapture.Matches,
-            kapture.Points3d,
-            kapture.Observations,
-        ],
-    )
+    base = read_structure(query)
     point_ids = np.loadtxt(colmap_map / "point3d_ids.txt", dtype=np.int64, ndmin=1)
     with atomic_dir(out) as tmp:
         work = tmp / "localize"

@@ -16,11 +16,10 @@ from pathlib import Path
 from typing import Optional
 
 import kapture
-import kapture.io.csv as kcsv
 import numpy as np
 
 from .io_utils import InputError, atomic_dir, run_tool, script_path
-from .kapture_io import feature_type, write_kapture
+from .kapture_io import feature_type, read_structure, write_kapture
 
 logger = logging.getLogger(__name__)
 
@@ -55,23 +54,11 @@ def main(
 
     conf = conf or MappingConfig()
     mapping = Path(mapping)
-    if not (mapping / "sensors" / "sensors.txt").is_file():
-        raise InputError(mapping, "not a kapture folder (no sensors/sensors.txt)")
+    base = read_structure(mapping)
     kpt_dir = _features_dir(mapping, keypoints, "keypoints")
     desc_dir = _features_dir(mapping, descriptors, "descriptors")
     if not global_features and not pairs:
         raise InputError(mapping, "need --global-features or --pairs to choose image pairs")
-    base = kcsv.kapture_from_dir(
-        str(mapping),
-        skip_list=[
-            kapture.Keypoints,
-            kapture.Descriptors,
-            kapture.GlobalFeatures,
-            kapture.Matches,
-            kapture.Points3d,
-            kapture.Observations,
-        ],
-    )
     with atomic_dir(out) as tmp:
         colmap = tmp / "colmap"
         colmap.mkdir()
