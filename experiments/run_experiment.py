@@ -161,7 +161,7 @@ def synthetic_run(out: Path, preset: str, world_seed: int):
         report.append(f"| {name} | " + " | ".join(f"{mean[c]:.1f}" for c in synth.CLASSES) + " |")
     figure = out / f"{slices[0]}_from_above.png"
     if not figure.exists():
-        plot_world.main(world / slices[0], figure)
+        plot_world.main(world / slices[0], figure, x_range=(0, 100))
     report += ["", f"![{slices[0]} from above]({figure.name})", ""]
     report += ["## Stage times (s)", ""] + [f"- {k}: {v:.1f}" for k, v in timings.items()] + [""]
     report += ["## Not there yet", ""] + [f"- {x}" for x in NOT_YET] + [""]
