@@ -6,14 +6,16 @@ What makes the problem hard for ILP(map) is built into the world's physics, afte
 ``shared/notes/synthetic-world-probe.md``: what the map saw most is what changes.
 
 - Facades and poles are *stable*: present in every session, descriptors that stay close.
-  Facade texture is poorer (detected with probability 0.35) and tree crowns hide it in the
-  leafy mapping seasons, so the map observes it less often.
-- Foliage is texture-rich (detected with probability 1.0) and well observed in the leafy
-  mapping seasons, but its descriptors drift strongly from season to season and most leaves are
-  gone in winter.
+  Facade texture is poorer (class detection rate 0.3 against 1.0 for leaves) and tree crowns
+  hide it in the leafy mapping seasons, so the map observes it less often.
+- Foliage is texture-rich and well observed in the leafy mapping seasons, but every season
+  change gives it a new texture (descriptors ~75 degrees away) and most leaves are gone in winter.
 - Ground texture is seen by many consecutive frames (up to 12 m away), so its observation
   counts are high, but its descriptors are near-duplicates of a few prototypes: ambiguous.
-- Parked cars are transient: each car exists in one session only.
+- Parked cars are transient: each car exists in one session only; they fill every slot.
+- Repeatability varies from point to point (a per-point saliency, the same in all sessions), so
+  among stable points the map's counts do tell which ones a query will detect; short tracks are
+  triangulated with errors of depth^2 x pixel noise / (focal x baseline).
 
 Each slice is written as ``SLICE/map`` (sessions 0-5: sensors, poses, R2D2-like float32 x 128
 keypoints/descriptors, points3d = mapping points detected at least twice, with position noise,
@@ -96,15 +98,20 @@ class WorldConfig:
     ground_prototypes: int = 12
     parking_spacing: float = 6.0
     parking_offset: float = 4.0
-    parking_occupancy: float = 0.5
-    car_points: int = 40
+    parking_occupancy: float = 1.0
+    car_points: int = 80
     # detection probability and descriptor behaviour per class
     detect: Dict[str, float] = field(
-        default_factory=lambda: dict(facade=0.35, pole=0.5, foliage=1.0, ground=0.9, car=0.8)
+        default_factory=lambda: dict(facade=0.3, pole=0.5, foliage=1.0, ground=1.5, car=0.8)
     )
     desc_noise: float = 0.25  # norm of the per-observation descriptor perturbation
     ground_spread: float = 0.15  # a ground point's own part around its prototype
-    season_drift: float = 1.2  # norm of foliage's per-texture change (about 50-60 degrees)
+    season_drift: float = 4.0  # norm of foliage's per-texture change: a new leaf texture (~75 degrees)
+    # Repeatability varies from point to point (salient corners vs faint texture), the same in
+    # every session: what the map detected often, a query is likely to detect too.
+    # Many points are faint (seen once or twice, like the short tracks of real SfM maps), a few
+    # are salient. Detection rate = min(1, class rate x saliency / mean saliency).
+    saliency: Tuple[float, float] = (0.5, 1.0)  # Beta(a, b)
     distractor_ratio: float = 0.15  # unmatched keypoints per detected one
 
 
@@ -122,13 +129,13 @@ PRESETS = {
         1,
         WorldConfig(
             street_length=234.0,
-            facade_density=19.0,
-            crown_points=6100,
-            ground_density=9.5,
-            pole_density=115.0,
-            car_points=1500,
+            facade_density=25.6,
+            crown_points=8200,
+            ground_density=12.8,
+            pole_density=155.0,
+            car_points=600,
             # CMU maps hold many short tracks (6.7 observations per point in the paper's table)
-            detect=dict(facade=0.10, pole=0.15, foliage=0.30, ground=0.27, car=0.25),
+            detect=dict(facade=0.072, pole=0.12, foliage=0.24, ground=0.36, car=0.19),
         ),
     ),
 }
@@ -147,6 +154,7 @@ class World:
     crowns: np.ndarray  # (T, 4) centre xyz, radius
     own_crown: np.ndarray  # (N,) crown index of foliage points, -1 otherwise
     seasons: Tuple[str, ...]
+    saliency: np.ndarray  # (N,) per-point repeatability
 
 
 def _unit(x):
@@ -233,7 +241,8 @@ def make_world(conf: WorldConfig, rng) -> World:
     base[is_ground] = _unit(
         prototypes[rng.integers(0, conf.ground_prototypes, is_ground.sum())] + conf.ground_spread * own
     )
-    return World(xyz, cls, alive, base, np.array(crowns).reshape(-1, 4), own_crown, seasons)
+    saliency = rng.beta(*conf.saliency, len(xyz))
+    return World(xyz, cls, alive, base, np.array(crowns).reshape(-1, 4), own_crown, seasons, saliency)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -295,7 +304,9 @@ def detect(world, tree, conf: WorldConfig, centre, R, session, rng):
     idx, pc, uv = idx[inside], pc[inside], uv[inside]
     cls = world.cls[idx]
     rng_dist = np.linalg.norm(pc, axis=1)
-    p = np.array([conf.detect[c] for c in CLASSES])[cls]
+    a, b = conf.saliency
+    rate = np.array([conf.detect[c] for c in CLASSES])[cls]
+    p = np.minimum(1.0, rate * world.saliency[idx] * (a + b) / a)
     p = np.where(cls == GROUND, p * season.ground * (rng_dist < conf.ground_range), p)
     keep = rng.random(len(idx)) < p
     keep[keep] &= ~_occluded_by_crowns(world, centre, idx[keep], season.crown_opacity, rng)
@@ -398,7 +409,7 @@ def _write_session_images(folder, world, tree, conf, sessions, seed, textures, r
             records[ts, f"cam{cam}"] = name
             poses[ts, f"cam{cam}"] = _pose(centre, R)
             meta.append((name, centre, cam, s))
-            on_image(name, ids, kp_of_det)
+            on_image(name, ids, kp_of_det, depth, centre)
     return meta
 
 
@@ -426,8 +437,14 @@ def generate_slice(out, conf: WorldConfig, seed: int, pairs_k: int = 10):
     records, poses = kapture.RecordsCamera(), kapture.Trajectories()
     seen = []  # (world id, image name, keypoint index) arrays per image
 
-    def remember(name, ids, kp):
+    depth_sum = np.zeros(len(world.xyz))
+    x_min, x_max = np.full(len(world.xyz), np.inf), np.full(len(world.xyz), -np.inf)
+
+    def remember(name, ids, kp, depth, centre):
         seen.append((name, ids, kp))
+        np.add.at(depth_sum, ids, depth)
+        x_min[ids] = np.minimum(x_min[ids], centre[0])
+        x_max[ids] = np.maximum(x_max[ids], centre[0])
 
     map_meta = _write_session_images(map_dir, world, tree, conf, range(n_map), seed, textures, records, poses, remember)
     world_ids = np.concatenate([ids for _, ids, _ in seen])
@@ -441,7 +458,11 @@ def generate_slice(out, conf: WorldConfig, seed: int, pairs_k: int = 10):
         for r, k in zip(rows[rows >= 0].tolist(), kp[rows >= 0].tolist()):
             observations.add(r, "r2d2", name, k)
     rng = np.random.default_rng([seed, 3])
-    xyz_map = world.xyz[in_map] + rng.normal(0, conf.map_position_noise, (len(in_map), 3))
+    # triangulation error: depth^2 x pixel noise / (focal x baseline), large for short tracks
+    depth = depth_sum[in_map] / counts[in_map]
+    baseline = np.maximum(x_max[in_map] - x_min[in_map], 0.5 * conf.frame_spacing)
+    sigma = np.maximum(conf.map_position_noise, depth**2 * conf.pixel_noise / (conf.focal * baseline))
+    xyz_map = world.xyz[in_map] + rng.normal(0, 1, (len(in_map), 3)) * sigma[:, None]
     map_names = [m[0] for m in map_meta]
     kd = kapture.Kapture(
         sensors=sensors,
@@ -497,6 +518,7 @@ def generate_slice(out, conf: WorldConfig, seed: int, pairs_k: int = 10):
         cls=world.cls,
         alive=world.alive,
         crowns=world.crowns,
+        saliency=world.saliency,
         map_point_world_id=in_map,
         map_obs_count=counts[in_map],
     )

@@ -77,6 +77,11 @@ def test_the_map_history_misleads(tmp_path):
         cls, alive = z["cls"], z["alive"]
     leaf, stable = cls == synth.FOLIAGE, np.isin(cls, [synth.FACADE, synth.POLE])
     assert alive[stable].all()
+    # repeatability is a property of the point: the map's counts of stable points follow it
+    with np.load(tmp_path / "w" / "slice0" / "truth" / "world.npz") as z:
+        in_map, counts, saliency = z["map_point_world_id"], z["map_obs_count"], z["saliency"]
+    facade = cls[in_map] == synth.FACADE
+    assert np.corrcoef(counts[facade], saliency[in_map][facade])[0, 1] > 0.3
     assert alive[leaf][:, :6].mean() > 0.95 and alive[leaf][:, 8:10].mean() < 0.2  # sessions 8, 9: winter
     assert (alive[cls == synth.CAR].sum(1) == 1).all()
     # descriptors: stable points stay close across sessions, leaves change with the season
