@@ -1,7 +1,6 @@
 """Small I/O helpers shared by every stage: the input-error type and atomic outputs."""
 
 import contextlib
-import json
 import os
 import shutil
 import tempfile
@@ -17,18 +16,26 @@ class InputError(Exception):
         super().__init__(f"{self.path}: {problem}")
 
 
+MARKER = ".dglmapsparse-output"
+
+
 @contextlib.contextmanager
 def atomic_dir(out):
     """Yield a temporary folder beside ``out``; move it into place only if the block succeeds.
 
     The temporary folder lives in the same parent so the final rename is atomic, and an
     interrupted or failed write leaves neither a half-written ``out`` nor the temporary folder.
+    An existing ``out`` is replaced only if it is empty or one of our outputs (it holds MARKER):
+    a mistyped --out must never delete someone's data.
     """
     out = Path(out).absolute()
+    if out.exists() and (not out.is_dir() or (any(out.iterdir()) and not (out / MARKER).exists())):
+        raise InputError(out, "exists and was not written by dglmapsparse: remove it or choose another output")
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
     try:
         yield tmp
+        (tmp / MARKER).write_text("written by dglmapsparse; safe to replace\n")
         if out.exists():
             trash = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.parent))
             os.replace(out, trash / out.name)
@@ -39,14 +46,6 @@ def atomic_dir(out):
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-
-
-def write_json_atomic(path, obj):
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    with open(tmp, "w") as f:
-        json.dump(obj, f, indent=1)
-    os.replace(tmp, path)
 
 
 def script_path(name):

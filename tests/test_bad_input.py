@@ -97,3 +97,15 @@ def test_every_subcommand_has_help():
     for name in COMMANDS:
         result = run_cli(name, "--help")
         assert result.returncode == 0 and "usage: dglmapsparse " + name in result.stdout
+
+
+def test_output_folder_of_someone_else_is_never_replaced(maupertuis, tmp_path):
+    out = tmp_path / "precious"
+    out.mkdir()
+    (out / "thesis.tex").write_text("years of work")
+    result = run_cli("graph", "--map", maupertuis, "--out", out)
+    assert result.returncode == 2 and "was not written by dglmapsparse" in result.stderr
+    assert (out / "thesis.tex").read_text() == "years of work"
+    # our own output is replaced on a rerun
+    assert run_cli("graph", "--map", maupertuis, "--out", tmp_path / "g").returncode == 0
+    assert run_cli("graph", "--map", maupertuis, "--out", tmp_path / "g").returncode == 0
