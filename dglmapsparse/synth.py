@@ -285,8 +285,8 @@ def _occluded_by_crowns(world, centre, idx, opacity, rng):
     t = u @ oc.T  # (n, T) distance along the ray to the crown centre's foot
     dist2 = (oc**2).sum(1)[None, :] - t**2
     crosses = (dist2 < r[None, :] ** 2) & (t > 0) & (t < length[:, None] - r[None, :] * 0.5)
-    crosses[np.arange(len(idx)), np.maximum(world.own_crown[idx], 0)] &= world.own_crown[idx] < 0
     # leaves are seen through the gaps of their own crown, but not through other crowns
+    crosses[np.arange(len(idx)), np.maximum(world.own_crown[idx], 0)] &= world.own_crown[idx] < 0
     hidden = crosses.any(1) & (rng.random(len(idx)) < opacity)
     return hidden
 
@@ -390,22 +390,12 @@ def _write_session_images(folder, world, tree, conf, sessions, seed, textures, r
             kps = np.r_[np.c_[uv, 4.0 + 20.0 / depth], np.c_[extra_uv, rng.uniform(2, 8, n_extra)]][order]
             descs = np.r_[desc, _unit(rng.normal(size=(n_extra, DIM)))][order]
             kp_of_det = np.argsort(order)[: len(ids)]
-            for kind, path, arr, write in (
-                (
-                    "kpt",
-                    get_keypoints_fullpath("r2d2", str(folder), name),
-                    kps.astype(np.float32),
-                    image_keypoints_to_file,
-                ),
-                (
-                    "desc",
-                    get_descriptors_fullpath("r2d2", str(folder), name),
-                    descs.astype(np.float32),
-                    image_descriptors_to_file,
-                ),
-            ):
-                Path(path).parent.mkdir(parents=True, exist_ok=True)
-                write(path, arr)
+            kpath = Path(get_keypoints_fullpath("r2d2", str(folder), name))
+            kpath.parent.mkdir(parents=True, exist_ok=True)
+            image_keypoints_to_file(str(kpath), kps.astype(np.float32))
+            dpath = Path(get_descriptors_fullpath("r2d2", str(folder), name))
+            dpath.parent.mkdir(parents=True, exist_ok=True)
+            image_descriptors_to_file(str(dpath), descs.astype(np.float32))
             records[ts, f"cam{cam}"] = name
             poses[ts, f"cam{cam}"] = _pose(centre, R)
             meta.append((name, centre, cam, s))
