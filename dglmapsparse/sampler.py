@@ -16,7 +16,7 @@ exist in the graph, so nothing of the query set can be sampled.
 from dataclasses import dataclass, field
 from typing import Dict, List, Optional
 
-from .graph import CONTAINING, KNN, REV_CONTAINING, REV_VISIBILITY, VISIBILITY
+from .graph import KNN, REV_CONTAINING, REV_VISIBILITY, VISIBILITY
 
 HOPS = (VISIBILITY, KNN, REV_VISIBILITY, REV_CONTAINING)  # input layer first, as DGL wants
 
@@ -145,7 +145,6 @@ def run(args):
 
 
 __all__ = [
-    "CONTAINING",
     "HOPS",
     "ImageSubgraph",
     "SamplerConfig",
