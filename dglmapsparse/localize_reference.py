@@ -113,9 +113,8 @@ def main(
                 poses[ts, sensor] = estimated[ts, sensor]
         base.trajectories = poses
         write_kapture(tmp, base, sorted(query_names), keypoints, descriptors, observations=observations)
-        for keep in ("eval",):
-            if (work / keep).is_dir():
-                shutil.copytree(work / keep, tmp / keep)
+        if (work / "eval").is_dir():
+            (work / "eval").rename(tmp / "eval")  # kapture_evaluate's report; the rest is scratch
         shutil.rmtree(work)
     print(f"{out}: {n_localized}/{len(query_names)} queries localized")
     return Path(out)
