@@ -48,6 +48,23 @@ def atomic_dir(out):
         raise
 
 
+@contextlib.contextmanager
+def atomic_file(path):
+    """Yield a temporary path beside ``path``; rename it to ``path`` only if the block succeeds."""
+    path = Path(path).absolute()
+    if path.is_dir():
+        raise InputError(path, "is a folder, expected a file name")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.tmp-", dir=path.parent)
+    os.close(fd)
+    try:
+        yield Path(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
 def script_path(name):
     """Full path of a console script installed beside this interpreter (kapture's, COLMAP's)."""
     import sys

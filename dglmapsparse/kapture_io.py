@@ -97,10 +97,10 @@ STRUCTURE_ONLY = [
 
 def read_structure(path):
     """A kapture's sensors, rigs, poses and records: none of its features or reconstruction."""
-    return _read_kapture(path, STRUCTURE_ONLY)
+    return read_kapture(path, STRUCTURE_ONLY)
 
 
-def _read_kapture(path, skip=(kapture.Observations, kapture.Matches, kapture.GlobalFeatures)):
+def read_kapture(path, skip=(kapture.Observations, kapture.Matches, kapture.GlobalFeatures)):
     path = Path(path)
     if not path.is_dir():
         raise InputError(path, "not a folder")
@@ -117,7 +117,7 @@ def _read_kapture(path, skip=(kapture.Observations, kapture.Matches, kapture.Glo
         raise InputError(path, f"kapture could not read it: {type(e).__name__}: {e}") from e
 
 
-def _image_set(kd, path):
+def image_set(kd, path):
     if kd.records_camera is None or len(kd.records_camera) == 0:
         raise InputError(Path(path) / "sensors" / "records_camera.txt", "missing or empty")
     records = sorted(kapture.flatten(kd.records_camera), key=lambda r: r[2])
@@ -147,7 +147,7 @@ def _image_set(kd, path):
     )
 
 
-def _feature_types(kd, path, keypoints_type):
+def feature_types(kd, path, keypoints_type):
     kp_types = sorted((kd.keypoints or {}).keys())
     if not kp_types:
         raise InputError(Path(path) / "reconstruction" / "keypoints", "no keypoints")
@@ -165,7 +165,7 @@ def _feature_types(kd, path, keypoints_type):
     return keypoints_type, desc_types[0]
 
 
-def _read_observations(path, keypoints_type, image_names, n_points):
+def read_observations(path, keypoints_type, image_names, n_points):
     """Flat (point, image, keypoint) arrays from kapture's observations reader."""
     obs_file = Path(path) / "reconstruction" / "observations.txt"
     if not obs_file.is_file():
@@ -241,8 +241,8 @@ def _read_features(kd, path, images, image, keypoint, keypoints_type, descriptor
 
 def _observed_features(kd, path, images, n_points, keypoints_type, descriptor_dtype):
     """The observations of ``path`` with their keypoints' positions and descriptors."""
-    keypoints_type, descriptors_type = _feature_types(kd, path, keypoints_type)
-    point, image, keypoint = _read_observations(path, keypoints_type, images.names, n_points)
+    keypoints_type, descriptors_type = feature_types(kd, path, keypoints_type)
+    point, image, keypoint = read_observations(path, keypoints_type, images.names, n_points)
     xy, desc = _read_features(
         kd, path, images, image, keypoint, keypoints_type, descriptors_type, DESCRIPTOR_DTYPES[descriptor_dtype]
     )
@@ -251,14 +251,14 @@ def _observed_features(kd, path, images, n_points, keypoints_type, descriptor_dt
 
 def load_map(path, keypoints_type: Optional[str] = None, descriptor_dtype: str = "float16") -> KaptureMap:
     """Load a kapture SfM map: images, poses, points3d, and the keypoints observing them."""
-    kd = _read_kapture(path)
+    kd = read_kapture(path)
     points_file = Path(path) / "reconstruction" / "points3d.txt"
     if kd.points3d is None or len(kd.points3d) == 0:
         raise InputError(points_file, "the map has no points3d")
     xyz = np.asarray(kd.points3d[:, :3], dtype=np.float64)
     if not np.isfinite(xyz).all():
         raise InputError(points_file, "points3d contain NaN or infinite coordinates")
-    images = _image_set(kd, path)
+    images = image_set(kd, path)
     obs, keypoints_type, descriptors_type = _observed_features(
         kd, path, images, len(xyz), keypoints_type, descriptor_dtype
     )
@@ -278,8 +278,8 @@ def load_localized_queries(
     path, n_map_points: int, keypoints_type: Optional[str] = None, descriptor_dtype: str = "float16"
 ) -> LocalizedQueries:
     """Load query images and their inlier 2D-3D matches to the map (map point ids)."""
-    kd = _read_kapture(path)
-    images = _image_set(kd, path)
+    kd = read_kapture(path)
+    images = image_set(kd, path)
     obs, _, _ = _observed_features(kd, path, images, n_map_points, keypoints_type, descriptor_dtype)
     logger.info("queries %s: %d images, %d 2D-3D matches", path, len(images.names), len(obs.point))
     return LocalizedQueries(str(Path(path).absolute()), images, obs)
@@ -297,25 +297,34 @@ def feature_type(folder):
     return folder.parent.name if folder.name in ("keypoints", "descriptors") else folder.name
 
 
-def write_kapture(out, base, image_names, keypoints_dir, descriptors_dir, points3d=None, observations=None):
+def write_kapture(
+    out, base, image_names, keypoints_dir, descriptors_dir, points3d=None, observations=None, feature_types=None
+):
     """Write a self-contained kapture: ``base``'s sensors/rigs/poses for ``image_names``, their
     feature files copied from the given feature folders, and an optional reconstruction.
 
     ``base`` is a kapture.Kapture (as read by kapture_from_dir); the output is written with
     kapture's own writers into ``out``, which must be a fresh folder (callers use atomic_dir).
+    ``feature_types`` = (keypoints type, descriptors type) names the features in the output
+    (default: the names of their folders), e.g. to match a map's when they are merged with it.
     """
     keep = set(image_names)
     records = kapture.RecordsCamera()
     for ts, sensor, name in kapture.flatten(base.records_camera):
         if name in keep:
             records[ts, sensor] = name
-    ktype, dtype = feature_type(keypoints_dir), feature_type(descriptors_dir)
+    ktype, dtype = feature_types or (feature_type(keypoints_dir), feature_type(descriptors_dir))
     kconf = kcsv.keypoints_config_from_file(str(Path(keypoints_dir) / "keypoints.txt"))
     dconf = kcsv.descriptors_config_from_file(str(Path(descriptors_dir) / "descriptors.txt"))
     with_features = {n for n in keep if feature_files(kapture.Keypoints, keypoints_dir, n).is_file()}
     keypoints = kapture.Keypoints(kconf.name, kconf.dtype, kconf.dsize, with_features)
     descriptors = kapture.Descriptors(
-        dconf.name, dconf.dtype, dconf.dsize, dconf.keypoints_type, dconf.metric_type, with_features
+        dconf.name,
+        dconf.dtype,
+        dconf.dsize,
+        ktype if feature_types else dconf.keypoints_type,
+        dconf.metric_type,
+        with_features,
     )
     kd = kapture.Kapture(
         sensors=base.sensors,

@@ -73,6 +73,26 @@ def vg_queries(tmp_path_factory, virtual_gallery, vg_features, vg_map):
     return out
 
 
+@pytest.fixture(scope="session")
+def synth_tiny(tmp_path_factory):
+    """The tiny synthetic world (one slice, 72 map and 72 query images)."""
+    from dglmapsparse import synth
+
+    out = tmp_path_factory.mktemp("synth") / "tiny"
+    synth.main("tiny", 0, out)
+    return out
+
+
+@pytest.fixture(scope="session")
+def synth_street(tmp_path_factory):
+    """A tiny world with a street twice as long: 144 query images, for localizer agreement."""
+    from dglmapsparse import synth
+
+    out = tmp_path_factory.mktemp("synth") / "street"
+    synth.main("tiny", 0, out, overrides={"street_length": 48.0})
+    return out
+
+
 def snapshot(folder):
     """Every file below ``folder`` with its size and mtime: to check inputs are left alone."""
     return sorted((str(p.relative_to(folder)), p.stat().st_size, p.stat().st_mtime_ns) for p in Path(folder).rglob("*"))

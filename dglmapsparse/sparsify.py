@@ -1,0 +1,214 @@
+"""Write a sparsified kapture map: only the selected 3D points, and only the keypoints that see them.
+
+The output is a complete, self-contained kapture (paper Sec. 4.1): the map's sensors, rigs, poses
+and image records; ``points3d`` holding the selected points (row i is the map's point
+``source_point_ids.txt[i]``); their observations; and for every image only the keypoints and
+descriptors that observe a selected point, renumbered in their original order. Images left with
+no keypoint keep their record and pose but have no feature files. #kpts, the paper's map size, is
+the number of keypoint descriptors left, which equals the selected points' observation count.
+
+A *selection* is a JSON file (``format: dglmapsparse-selection``) holding the kept point ids and
+the method, budget and seed that produced it; ``select`` writes them, ``write_selection`` too.
+"""
+
+import argparse
+import json
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Optional
+
+import kapture
+import kapture.io.csv as kcsv
+import numpy as np
+from kapture.io.features import (
+    get_descriptors_fullpath,
+    get_keypoints_fullpath,
+    image_descriptors_from_file,
+    image_descriptors_to_file,
+    image_keypoints_from_file,
+    image_keypoints_to_file,
+)
+
+from .io_utils import InputError, atomic_dir, atomic_file
+from .kapture_io import feature_types, image_set, read_kapture, read_observations
+
+logger = logging.getLogger(__name__)
+
+SELECTION_FORMAT = "dglmapsparse-selection"
+PROVENANCE = "sparsify.json"
+
+
+@dataclass
+class Selection:
+    points: np.ndarray  # sorted, unique map point ids (rows of the map's points3d)
+    method: str
+    budget: int  # the n_desired asked for
+    seed: Optional[int] = None
+    n_map_points: Optional[int] = None  # size of the map it was made for, checked by sparsify
+    info: dict = field(default_factory=dict)  # e.g. solver status, objective, gap
+
+
+def write_selection(path, sel: Selection):
+    doc = {
+        "format": SELECTION_FORMAT,
+        "version": 1,
+        "method": sel.method,
+        "budget": int(sel.budget),
+        "seed": None if sel.seed is None else int(sel.seed),
+        "n_map_points": None if sel.n_map_points is None else int(sel.n_map_points),
+        "n_points": int(len(sel.points)),
+        "info": sel.info,
+        "points": [int(p) for p in np.sort(np.asarray(sel.points))],
+    }
+    with atomic_file(path) as tmp:
+        tmp.write_text(json.dumps(doc) + "\n")
+    return Path(path)
+
+
+def read_selection(path) -> Selection:
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(path, "no such selection file")
+    try:
+        doc = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise InputError(path, f"not a selection file (not JSON: {e})") from e
+    if not isinstance(doc, dict) or doc.get("format") != SELECTION_FORMAT:
+        raise InputError(path, f'not a selection file (no "format": "{SELECTION_FORMAT}")')
+    raw = doc.get("points")
+    if not isinstance(raw, list) or not all(isinstance(p, int) and not isinstance(p, bool) for p in raw):
+        raise InputError(path, '"points" must be a list of integer point ids')
+    points = np.asarray(raw, dtype=np.int64)
+    if len(np.unique(points)) != len(points):
+        raise InputError(path, "a point id appears twice")
+    return Selection(
+        points=np.sort(points),
+        method=str(doc.get("method", "unknown")),
+        budget=int(doc.get("budget", len(points))),
+        seed=doc.get("seed"),
+        n_map_points=doc.get("n_map_points"),
+        info=doc.get("info") or {},
+    )
+
+
+def _check(sel: Selection, selection_path, map_path, n_points):
+    if len(sel.points) == 0:
+        raise InputError(selection_path, "selects no points: a map without points cannot localize anything")
+    bad = sel.points[(sel.points < 0) | (sel.points >= n_points)]
+    if len(bad):
+        raise InputError(
+            selection_path, f"names point {int(bad[0])}, which {map_path} lacks (it has {n_points} points)"
+        )
+    if sel.n_map_points is not None and sel.n_map_points != n_points:
+        raise InputError(
+            selection_path, f"was made for a map of {sel.n_map_points} points, but {map_path} has {n_points}"
+        )
+
+
+def _renumber(image, keypoint):
+    """New keypoint index of each kept observation: its rank among its image's kept keypoints."""
+    base = int(keypoint.max()) + 1
+    kept, inverse = np.unique(image * base + keypoint, return_inverse=True)
+    kept_image, kept_keypoint = kept // base, kept % base
+    first_of_image = np.searchsorted(kept_image, kept_image)
+    return (np.arange(len(kept)) - first_of_image)[inverse], kept_image, kept_keypoint
+
+
+def main(map_path, selection_path, out):
+    map_path, out = Path(map_path), Path(out)
+    sel = read_selection(selection_path)
+    kd = read_kapture(map_path)
+    if kd.points3d is None or len(kd.points3d) == 0:
+        raise InputError(map_path / "reconstruction" / "points3d.txt", "the map has no points3d")
+    n_points = len(kd.points3d)
+    _check(sel, selection_path, map_path, n_points)
+    keypoints_type, descriptors_type = feature_types(kd, map_path, None)
+    names = image_set(kd, map_path).names
+    point, image, keypoint = read_observations(map_path, keypoints_type, names, n_points)
+
+    keep = np.zeros(n_points, dtype=bool)
+    keep[sel.points] = True
+    kept_obs = keep[point]
+    point, image, keypoint = point[kept_obs], image[kept_obs], keypoint[kept_obs]
+    new_point = np.searchsorted(sel.points, point)
+    new_keypoint, kept_image, kept_keypoint = _renumber(image, keypoint)
+    bounds = np.searchsorted(kept_image, np.arange(len(names) + 1))
+
+    kconf, dconf = kd.keypoints[keypoints_type], kd.descriptors[descriptors_type]
+    with_features = set()
+    with atomic_dir(out) as tmp:
+        for i in np.flatnonzero(np.diff(bounds)):
+            name = names[i]
+            rows = kept_keypoint[bounds[i] : bounds[i + 1]]
+            src_kp = get_keypoints_fullpath(keypoints_type, str(map_path), name)
+            src_desc = get_descriptors_fullpath(descriptors_type, str(map_path), name)
+            kps = image_keypoints_from_file(src_kp, kconf.dtype, kconf.dsize)
+            descs = image_descriptors_from_file(src_desc, dconf.dtype, dconf.dsize)
+            if len(kps) != len(descs) or rows[-1] >= len(kps):
+                raise InputError(
+                    src_desc, f"{len(descs)} descriptors and {len(kps)} keypoints; observations need {rows[-1] + 1}"
+                )
+            dst_kp = Path(get_keypoints_fullpath(keypoints_type, str(tmp), name))
+            dst_desc = Path(get_descriptors_fullpath(descriptors_type, str(tmp), name))
+            dst_kp.parent.mkdir(parents=True, exist_ok=True)
+            dst_desc.parent.mkdir(parents=True, exist_ok=True)
+            image_keypoints_to_file(str(dst_kp), kps[rows])
+            image_descriptors_to_file(str(dst_desc), descs[rows])
+            with_features.add(name)
+
+        observations = kapture.Observations()
+        for p, i, k in zip(new_point.tolist(), image.tolist(), new_keypoint.tolist()):
+            observations.add(p, keypoints_type, names[i], k)
+        sparse = kapture.Kapture(
+            sensors=kd.sensors,
+            rigs=kd.rigs,
+            trajectories=kd.trajectories,
+            records_camera=kd.records_camera,
+            keypoints={
+                keypoints_type: kapture.Keypoints(kconf.type_name, kconf.dtype, kconf.dsize, with_features),
+            },
+            descriptors={
+                descriptors_type: kapture.Descriptors(
+                    dconf.type_name, dconf.dtype, dconf.dsize, dconf.keypoints_type, dconf.metric_type, with_features
+                ),
+            },
+            points3d=kapture.Points3d(np.asarray(kd.points3d)[sel.points]),
+            observations=observations,
+        )
+        kcsv.kapture_to_dir(str(tmp), sparse)
+        np.savetxt(tmp / "source_point_ids.txt", sel.points, fmt="%d")
+        provenance = {
+            "source_map": str(map_path.absolute()),
+            "selection": str(Path(selection_path).absolute()),
+            "method": sel.method,
+            "budget": sel.budget,
+            "seed": sel.seed,
+            "info": sel.info,
+            "n_points": int(len(sel.points)),
+            "n_kpts": int(len(new_point)),
+            "n_images": len(names),
+            "n_images_with_keypoints": len(with_features),
+        }
+        (tmp / PROVENANCE).write_text(json.dumps(provenance, indent=1) + "\n")
+    print(
+        f"{out}: {len(sel.points)} of {n_points} points, {len(new_point)} kpts, "
+        f"{len(with_features)}/{len(names)} images with keypoints"
+    )
+    return provenance
+
+
+def read_provenance(map_path):
+    """The selection that produced a sparsified map, or None for a map we did not sparsify."""
+    path = Path(map_path) / PROVENANCE
+    return json.loads(path.read_text()) if path.is_file() else None
+
+
+def add_arguments(parser: argparse.ArgumentParser):
+    parser.add_argument("--map", required=True, help="kapture map (points3d, observations, features)")
+    parser.add_argument("--select", required=True, help="selection file (JSON, written by `dglmapsparse select`)")
+    parser.add_argument("--out", required=True, help="output folder for the sparsified kapture map")
+
+
+def run(args):
+    main(args.map, args.select, args.out)
