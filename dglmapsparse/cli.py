@@ -13,6 +13,10 @@ COMMANDS = {
     "inspect": ("kapture_io", "summarize a kapture map (and localized queries) as the graph builder reads it"),
     "triangulate": ("triangulate", "build a kapture map with kapture-localization's mapping pipeline (COLMAP)"),
     "localize-reference": ("localize_reference", "localize queries with kapture-localization's COLMAP pipeline"),
+    "pairs": ("pairs", "query-map image pairs from global features (kapture-localization's retrieval)"),
+    "sparsify": ("sparsify", "write a kapture map holding only the selected points and their keypoints"),
+    "localize": ("localize", "localize queries on a kapture map (fast in-process, or kapture-localization)"),
+    "evaluate": ("evaluate", "localize queries on a map and write recall vs map size (results.json)"),
     "graph": ("graph", "build the point/keypoint/image heterograph of a kapture map"),
     "sample": ("sampler", "print the four-hop subgraph of one map image"),
 }

@@ -1,0 +1,462 @@
+"""Localize query images against a kapture map (full or sparsified), two ways that must agree.
+
+``kapture``: kapture-localization's pipeline, each step a subprocess with its own command line:
+``kapture_merge.py`` (map + queries) → ``kapture_compute_matches.py`` (mutual nearest neighbours
+on the image pairs) → ``kapture_pycolmap_localize.py`` (2D-3D correspondences through the map's
+observations, RANSAC PnP with pycolmap). It is what a user of the paper runs, and the reference.
+
+``fast`` (default): the same steps in one process, for sweeps that localize thousands of queries
+dozens of times: the map's kept keypoints (those observing a point) are matched to each query's
+keypoints by a batched torch matmul with the mutual check, correspondences are deduplicated as
+kapture-localization's default (``ignore``: each query keypoint and each 3D point used once, in
+pair order), and the pose comes from the same pycolmap RANSAC PnP with the same options.
+
+``dglmapsparse localize`` writes a *localized query kapture*: the queries, their estimated poses
+and, for ``fast``, ``reconstruction/observations.txt`` with each query's inlier 2D-3D matches (map
+point ids) and the query features — what ``graph --queries`` reads for labels and ILP(query).
+"""
+
+import argparse
+import logging
+import os
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Dict, Optional
+
+import kapture
+import kapture.io.csv as kcsv
+import numpy as np
+from kapture.io.features import get_descriptors_fullpath, get_keypoints_fullpath
+
+from .io_utils import InputError, atomic_dir, run_tool, script_path
+from .kapture_io import feature_files, feature_types, image_set, read_kapture, read_observations, write_kapture
+from .pairs import read_pairs, write_pairs
+
+logger = logging.getLogger(__name__)
+
+LOCALIZERS = ("fast", "kapture")
+
+
+@dataclass
+class LocalizeConfig:
+    # RANSAC options of kapture_pycolmap_localize.py's defaults, so both localizers pose the same problem
+    max_error: float = 8.0  # px
+    min_inlier_ratio: float = 0.01
+    min_num_trials: int = 1000
+    max_num_trials: int = 100000
+    confidence: float = 0.9999
+    max_scores: int = 2**25  # similarity entries per batched matmul: bounds memory (128 MB)
+    workers: int = 0  # threads for RANSAC (0: one per core); fast localizer only
+
+
+@dataclass
+class Localization:
+    names: list  # query image names, in records order
+    poses: Dict[str, kapture.PoseTransform]  # world-to-camera, localized queries only
+    n_matches: Dict[str, int]  # 2D-3D correspondences given to RANSAC
+    n_inliers: Dict[str, int]
+    inliers: Optional[dict] = None  # fast only: {"query", "keypoint", "point"} arrays
+    seconds: float = 0.0
+    info: dict = field(default_factory=dict)
+
+
+@dataclass
+class MapIndex:
+    """What a localizer needs of a kapture map: images, points, observations, where features are."""
+
+    path: Path
+    kd: kapture.Kapture
+    names: list
+    points_xyz: np.ndarray
+    obs_point: np.ndarray  # observations, sorted by (image, keypoint)
+    obs_image: np.ndarray
+    obs_keypoint: np.ndarray
+    feature_types: tuple
+
+    @property
+    def with_features(self):
+        return {self.names[i] for i in np.unique(self.obs_image)} | set(self.kd.keypoints[self.feature_types[0]])
+
+    @property
+    def n_kpts(self):
+        return int(len(self.obs_point))
+
+
+def read_map(map_dir) -> MapIndex:
+    map_dir = Path(map_dir)
+    kd = read_kapture(map_dir)
+    if kd.points3d is None or len(kd.points3d) == 0:
+        raise InputError(map_dir / "reconstruction" / "points3d.txt", "the map has no points3d")
+    types = feature_types(kd, map_dir, None)
+    names = image_set(kd, map_dir).names
+    point, image, keypoint = read_observations(map_dir, types[0], names, len(kd.points3d))
+    xyz = np.asarray(kd.points3d[:, :3], dtype=np.float64)
+    return MapIndex(map_dir, kd, names, xyz, point, image, keypoint, types)
+
+
+def _read_map_features(m: MapIndex, images):
+    """Every keypoint the map holds for ``images`` (not only observing ones, as kapture matches
+    them all), with the point each observes (-1: none)."""
+    from kapture.io.features import image_descriptors_from_file
+
+    kconf = m.kd.keypoints[m.feature_types[0]]
+    dconf = m.kd.descriptors[m.feature_types[1]]
+    bounds = np.searchsorted(m.obs_image, np.arange(len(m.names) + 1))
+    descs, points = [], []
+    for i in images:
+        name = m.names[i]
+        if name not in kconf:
+            descs.append(np.zeros((0, dconf.dsize), np.float32)), points.append(np.zeros(0, np.int64))
+            continue
+        path = get_descriptors_fullpath(m.feature_types[1], str(m.path), name)
+        d = np.asarray(image_descriptors_from_file(path, dconf.dtype, dconf.dsize), dtype=np.float32)
+        p = np.full(len(d), -1, dtype=np.int64)
+        lo, hi = bounds[i], bounds[i + 1]
+        if hi > lo and m.obs_keypoint[hi - 1] >= len(d):
+            raise InputError(path, f"{len(d)} descriptors, but observations name keypoint {m.obs_keypoint[hi - 1]}")
+        p[m.obs_keypoint[lo:hi]] = m.obs_point[lo:hi]
+        descs.append(d), points.append(p)
+    return descs, points
+
+
+@dataclass
+class Queries:
+    kd: kapture.Kapture  # structure of the query kapture (sensors, records, ground truth if any)
+    path: Path
+    names: list
+    sensors: list  # sensor id per query
+    keypoints_dir: Path  # folder holding TYPE's keypoint files (kapture's or an orphan one)
+    descriptors_dir: Path
+    feature_types: tuple  # the map's (keypoints type, descriptors type)
+    has_own_features: bool
+
+    @property
+    def keypoints_type(self):
+        return self.feature_types[0]
+
+
+def read_queries(query_dir, map_feature_types, keypoints=None, descriptors=None, sensors=None) -> Queries:
+    """The query kapture, and where its features are: its own, or orphan folders given by the user.
+    ``sensors`` keeps only the queries of those cameras (e.g. the test camera)."""
+    query_dir = Path(query_dir)
+    keypoints_type = map_feature_types[0]
+    kd = read_kapture(query_dir)
+    if kd.records_camera is None or len(kd.records_camera) == 0:
+        raise InputError(query_dir / "sensors" / "records_camera.txt", "missing or empty")
+    records = sorted(kapture.flatten(kd.records_camera), key=lambda r: r[2])
+    if sensors:
+        unknown = sorted(set(sensors) - {r[1] for r in records})
+        if unknown:
+            raise InputError(query_dir / "sensors" / "records_camera.txt", f"no images of sensor(s) {unknown}")
+        records = [r for r in records if r[1] in set(sensors)]
+    if keypoints or descriptors:
+        if not (keypoints and descriptors):
+            raise InputError(query_dir, "give both --keypoints and --descriptors for the queries")
+        kp_dir, desc_dir, own = Path(keypoints), Path(descriptors), False
+    else:
+        if not kd.keypoints or keypoints_type not in kd.keypoints:
+            raise InputError(
+                query_dir, f"no keypoints of the map's type {keypoints_type!r}: give --keypoints and --descriptors"
+            )
+        _, desc_type = feature_types(kd, query_dir, keypoints_type)
+        if desc_type != map_feature_types[1]:
+            raise InputError(query_dir, f"descriptors {desc_type!r} differ from the map's {map_feature_types[1]!r}")
+        kp_dir = Path(get_keypoints_fullpath(keypoints_type, str(query_dir)))
+        desc_dir = Path(get_descriptors_fullpath(desc_type, str(query_dir)))
+        own = True
+    for folder, kind in ((kp_dir, "keypoints"), (desc_dir, "descriptors")):
+        if not (folder / f"{kind}.txt").is_file():
+            raise InputError(folder, f"not a {kind} folder (no {kind}.txt)")
+    return Queries(
+        kd, query_dir, [r[2] for r in records], [r[1] for r in records], kp_dir, desc_dir, map_feature_types, own
+    )
+
+
+def _read_query_features(q: Queries):
+    kconf = kcsv.keypoints_config_from_file(str(q.keypoints_dir / "keypoints.txt"))
+    dconf = kcsv.descriptors_config_from_file(str(q.descriptors_dir / "descriptors.txt"))
+    from kapture.io.features import image_descriptors_from_file, image_keypoints_from_file
+
+    xy, desc = [], []
+    for name in q.names:
+        kp_file = feature_files(kapture.Keypoints, q.keypoints_dir, name)
+        desc_file = feature_files(kapture.Descriptors, q.descriptors_dir, name)
+        if not kp_file.is_file() or not desc_file.is_file():
+            raise InputError(kp_file if not kp_file.is_file() else desc_file, f"missing: query image {name!r}")
+        k = image_keypoints_from_file(str(kp_file), kconf.dtype, kconf.dsize)
+        d = image_descriptors_from_file(str(desc_file), dconf.dtype, dconf.dsize)
+        if len(k) != len(d):
+            raise InputError(desc_file, f"{len(d)} descriptors but {len(k)} keypoints in {kp_file}")
+        xy.append(np.asarray(k[:, :2], dtype=np.float64))
+        desc.append(np.asarray(d, dtype=np.float32))
+    return xy, desc
+
+
+def _colmap_camera(sensor):
+    import pycolmap
+    from kapture.converter.colmap.cameras import CAMERA_MODEL_NAME_ID, get_colmap_camera
+
+    model_id, width, height, params, _ = get_colmap_camera(sensor)
+    return pycolmap.Camera(
+        model=CAMERA_MODEL_NAME_ID[model_id][0], width=int(width), height=int(height), params=list(params)
+    )
+
+
+def _stack(counts):
+    start = np.zeros(len(counts) + 1, dtype=np.int64)
+    np.cumsum(counts, out=start[1:])
+    return start
+
+
+def mutual_matches(q_desc, q_start, m_desc, m_start, pair_q, pair_m, max_scores):
+    """Mutual nearest neighbours (dot product) for every (query, map image) pair, batched.
+
+    Returns (pair index, query keypoint, map row) of every mutual match. Pairs are sorted by size
+    so that each padded batch wastes little; a batch holds at most ``max_scores`` similarities.
+    """
+    import torch
+
+    q_desc, m_desc = torch.from_numpy(q_desc), torch.from_numpy(m_desc)
+    nq, nm = q_start[pair_q + 1] - q_start[pair_q], m_start[pair_m + 1] - m_start[pair_m]
+    order = np.lexsort((nq, nm))
+    out = []
+    lo = 0
+    while lo < len(order):
+        hi, max_q = lo + 1, nq[order[lo]]
+        while hi < len(order) and (hi + 1 - lo) * max(max_q, nq[order[hi]]) * nm[order[hi]] <= max_scores:
+            max_q = max(max_q, nq[order[hi]])
+            hi += 1
+        batch = order[lo:hi]
+        lq, lm = int(nq[batch].max()), int(nm[batch].max())
+        iq, im = torch.arange(lq), torch.arange(lm)
+        valid_q = iq[None] < torch.from_numpy(nq[batch])[:, None]
+        valid_m = im[None] < torch.from_numpy(nm[batch])[:, None]
+        rows_q = torch.from_numpy(q_start[pair_q[batch]])[:, None] + iq[None]
+        rows_m = torch.from_numpy(m_start[pair_m[batch]])[:, None] + im[None]
+        dq = q_desc[torch.where(valid_q, rows_q, 0)]
+        dm = m_desc[torch.where(valid_m, rows_m, 0)]
+        sim = torch.bmm(dq, dm.transpose(1, 2))
+        sim.masked_fill_(~valid_m[:, None, :], -torch.inf)
+        sim.masked_fill_(~valid_q[:, :, None], -torch.inf)
+        nn_qm = sim.max(dim=2)[1]
+        nn_mq = sim.max(dim=1)[1]
+        mutual = valid_q & (torch.gather(nn_mq, 1, nn_qm) == iq[None])
+        b, k = torch.nonzero(mutual, as_tuple=True)
+        out.append(np.stack([batch[b.numpy()], k.numpy(), rows_m[b, nn_qm[b, k]].numpy()], axis=1))
+        lo = hi
+    return np.concatenate(out) if out else np.zeros((0, 3), dtype=np.int64)
+
+
+def first_unique(*keys):
+    """Mask of the items kept by a greedy pass that accepts an item unless an accepted earlier item
+    shares one of its keys (kapture-localization's ``ignore`` strategy), without a Python loop:
+    an item first among the remaining ones for every key is accepted; items sharing a key with it
+    are rejected; repeat."""
+    n = len(keys[0])
+    accepted = np.zeros(n, dtype=bool)
+    alive = np.ones(n, dtype=bool)
+    while alive.any():
+        idx = np.flatnonzero(alive)
+        first = np.ones(len(idx), dtype=bool)
+        for key in keys:
+            _, pos = np.unique(key[idx], return_index=True)
+            is_first = np.zeros(len(idx), dtype=bool)
+            is_first[pos] = True
+            first &= is_first
+        accepted[idx[first]] = True
+        alive[idx[first]] = False
+        for key in keys:
+            alive &= ~np.isin(key, key[idx[first]])
+    return accepted
+
+
+def localize_fast(m: MapIndex, q: Queries, pairs, conf: LocalizeConfig) -> Localization:
+    import pycolmap
+    import quaternion
+
+    t0 = time.time()
+    map_index = {n: i for i, n in enumerate(m.names)}
+    pair_q, pair_m, rank = [], [], []
+    for qi, name in enumerate(q.names):
+        for r, other in enumerate(pairs.get(name, [])):
+            pair_q.append(qi), pair_m.append(map_index[other]), rank.append(r)
+    pair_q, pair_m, rank = (np.asarray(a, dtype=np.int64) for a in (pair_q, pair_m, rank))
+    # only the map images some query is paired with are read; pair_m becomes an index into them
+    paired, pair_m_local = np.unique(pair_m, return_inverse=True)
+    m_desc, m_point = _read_map_features(m, paired)
+    m_start = _stack([len(d) for d in m_desc])
+    q_xy, q_desc = _read_query_features(q)
+    q_start = _stack([len(d) for d in q_desc])
+    has_data = (m_start[pair_m_local + 1] > m_start[pair_m_local]) & (q_start[pair_q + 1] > q_start[pair_q])
+    pair_q, pair_m, pair_m_local, rank = pair_q[has_data], pair_m[has_data], pair_m_local[has_data], rank[has_data]
+
+    matches = mutual_matches(
+        np.concatenate(q_desc), q_start, np.concatenate(m_desc), m_start, pair_q, pair_m_local, conf.max_scores
+    )
+    pair, kp, row = matches[:, 0], matches[:, 1], matches[:, 2]
+    point = np.concatenate(m_point)[row]
+    seen = point >= 0  # a match to a keypoint observing no point gives no 2D-3D correspondence
+    pair, kp, row, point = pair[seen], kp[seen], row[seen], point[seen]
+    query = pair_q[pair]
+    # kapture lists a pair's matches by keypoint of the image whose name sorts first
+    map_first = np.array([m.names[j] < q.names[i] for i, j in zip(pair_q, pair_m)], dtype=bool)
+    within = np.where(map_first[pair], row - m_start[pair_m_local[pair]], kp)
+    order = np.lexsort((within, rank[pair], query))
+    query, kp, point = query[order], kp[order], point[order]
+    base = np.int64(max(len(m.points_xyz), int(q_start[-1])) + 1)
+    keep = first_unique(query * base + kp, query * base + point)
+    query, kp, point = query[keep], kp[keep], point[keep]
+
+    bounds = np.searchsorted(query, np.arange(len(q.names) + 1))
+    options = pycolmap.AbsolutePoseEstimationOptions()
+    for key in ("max_error", "min_inlier_ratio", "min_num_trials", "max_num_trials", "confidence"):
+        setattr(options.ransac, key, getattr(conf, key))
+    cameras = {s: _colmap_camera(q.kd.sensors[s]) for s in set(q.sensors)}
+
+    def pnp(i):
+        lo, hi = bounds[i], bounds[i + 1]
+        if hi == lo:
+            return None
+        return pycolmap.absolute_pose_estimation(
+            q_xy[i][kp[lo:hi]], m.points_xyz[point[lo:hi]], cameras[q.sensors[i]], options
+        )
+
+    # RANSAC is most of the time; pycolmap releases the GIL, and each query's result is the same
+    # as in a serial loop (COLMAP seeds its RANSAC per call)
+    with ThreadPoolExecutor(conf.workers or os.cpu_count()) as pool:
+        results = list(pool.map(pnp, range(len(q.names))))
+    poses, n_matches, n_inliers, inlier_mask = {}, {}, {}, np.zeros(len(query), dtype=bool)
+    for i, (name, ret) in enumerate(zip(q.names, results)):
+        n_matches[name], n_inliers[name] = int(bounds[i + 1] - bounds[i]), 0
+        if ret is None or ret["num_inliers"] == 0:
+            continue
+        mat = ret["cam_from_world"].matrix()
+        poses[name] = kapture.PoseTransform(quaternion.from_rotation_matrix(mat[:3, :3]), mat[:3, 3])
+        n_inliers[name] = int(ret["num_inliers"])
+        inlier_mask[bounds[i] : bounds[i + 1]] = np.asarray(ret["inliers"], dtype=bool)
+    inliers = {"query": query[inlier_mask], "keypoint": kp[inlier_mask], "point": point[inlier_mask]}
+    return Localization(list(q.names), poses, n_matches, n_inliers, inliers, time.time() - t0)
+
+
+def localize_kapture(map_dir, q: Queries, pairs, work, conf: LocalizeConfig, map_with_features) -> Localization:
+    """kapture-localization's pycolmap pipeline, each step a subprocess; ``work`` is scratch space."""
+    t0 = time.time()
+    work.mkdir(parents=True, exist_ok=True)
+    log = work / "pipeline.log"
+    query_dir = q.path
+    if not q.has_own_features:
+        # the pipeline needs the query features inside the query kapture, under the map's type name
+        query_dir = work / "query"
+        write_kapture(query_dir, q.kd, q.names, q.keypoints_dir, q.descriptors_dir, feature_types=q.feature_types)
+    # kapture_pycolmap_localize.py stops on a pair whose map image has no features (a sparsified
+    # map leaves some images without keypoints): such pairs cannot give a match, so drop them
+    kept = {name: [m for m in ms if m in map_with_features] for name, ms in pairs.items()}
+    pairs_file = write_pairs(work / "pairs.txt", {k: v for k, v in kept.items() if v})
+    merged, localized = work / "merged", work / "localized"
+    py = sys.executable
+    run_tool([py, script_path("kapture_merge.py"), "-v", "info", "-i", Path(map_dir).absolute(), query_dir,
+              "-o", merged, "--image_transfer", "skip"], log)  # fmt: skip
+    run_tool([py, script_path("kapture_compute_matches.py"), "-v", "info", "-i", merged,
+              "--pairsfile-path", pairs_file], log)  # fmt: skip
+    run_tool([py, script_path("kapture_pycolmap_localize.py"), "-v", "info", "-i", merged, "--query", query_dir,
+              "-o", localized, "--pairsfile-path", pairs_file, "--keypoints-type", q.keypoints_type,
+              "--max-error", conf.max_error, "--min-num-iterations", conf.min_num_trials,
+              "--max-num-iterations", conf.max_num_trials, "--write-detailed-report"], log)  # fmt: skip
+    estimated = kcsv.trajectories_from_file(str(localized / "sensors" / "trajectories.txt"))
+    records = {r[2]: (r[0], r[1]) for r in kapture.flatten(q.kd.records_camera)}
+    poses, n_matches, n_inliers = {}, {}, {}
+    import json
+
+    for name in q.names:
+        n_matches[name] = n_inliers[name] = 0
+        if records[name] in estimated:
+            poses[name] = estimated[records[name]]
+        report = localized / "pycolmap_cache" / f"{name}.json"
+        if report.is_file():
+            detail = json.loads(report.read_text())
+            n_matches[name] = int(detail["num_correspondences"])
+            n_inliers[name] = len(detail["num_inliers"])
+    return Localization(list(q.names), poses, n_matches, n_inliers, None, time.time() - t0, {"log": str(log)})
+
+
+def localize(
+    map_dir,
+    query_dir,
+    pairs_file,
+    localizer="fast",
+    keypoints=None,
+    descriptors=None,
+    conf=None,
+    work=None,
+    sensors=None,
+):
+    """Localize the queries of ``query_dir`` on the kapture map ``map_dir``; returns a Localization."""
+    if localizer not in LOCALIZERS:
+        raise InputError(localizer, f"unknown localizer; choose from {LOCALIZERS}")
+    conf = conf or LocalizeConfig()
+    m = read_map(map_dir)
+    q = read_queries(query_dir, m.feature_types, keypoints, descriptors, sensors)
+    pairs = read_pairs(pairs_file, q.names, m.names)
+    if localizer == "fast":
+        return localize_fast(m, q, pairs, conf), m, q
+    if work is None:
+        raise ValueError("the kapture localizer needs a work folder")
+    return localize_kapture(map_dir, q, pairs, Path(work), conf, m.with_features), m, q
+
+
+def write_localized(out, loc: Localization, q: Queries, with_observations=True):
+    """A localized query kapture: the queries, estimated poses and (fast) inlier 2D-3D matches."""
+    base = kapture.Kapture(sensors=q.kd.sensors, rigs=q.kd.rigs, records_camera=q.kd.records_camera)
+    records = {r[2]: (r[0], r[1]) for r in kapture.flatten(q.kd.records_camera)}
+    base.trajectories = kapture.Trajectories()
+    for name, pose in loc.poses.items():
+        base.trajectories[records[name]] = pose
+    observations = None
+    if with_observations and loc.inliers is not None:
+        observations = kapture.Observations()
+        for qi, k, p in zip(*(loc.inliers[key].tolist() for key in ("query", "keypoint", "point"))):
+            observations.add(p, q.keypoints_type, loc.names[qi], k)
+        write_kapture(out, base, loc.names, q.keypoints_dir, q.descriptors_dir, observations=observations,
+                      feature_types=q.feature_types)  # fmt: skip
+    else:
+        kcsv.kapture_to_dir(str(out), base)
+
+
+def main(
+    map_dir, query_dir, pairs_file, out, localizer="fast", keypoints=None, descriptors=None, conf=None, sensors=None
+):
+    with atomic_dir(out) as tmp:
+        loc, _, q = localize(
+            map_dir, query_dir, pairs_file, localizer, keypoints, descriptors, conf, tmp / "work", sensors
+        )
+        import shutil
+
+        shutil.rmtree(tmp / "work", ignore_errors=True)
+        write_localized(tmp, loc, q)
+    print(f"{out}: {len(loc.poses)}/{len(loc.names)} queries localized ({localizer}, {loc.seconds:.1f} s)")
+    return loc
+
+
+def add_localizer_arguments(parser: argparse.ArgumentParser):
+    parser.add_argument("--map", required=True, help="kapture map (full or sparsified)")
+    parser.add_argument("--query", required=True, help="query kapture (ground truth poses, if any, are not used)")
+    parser.add_argument("--pairs", required=True, help="query-map image pairs file (see `dglmapsparse pairs`)")
+    parser.add_argument("--localizer", choices=LOCALIZERS, default="fast")
+    parser.add_argument("--keypoints", help="query keypoints folder, when the query kapture has no features")
+    parser.add_argument("--descriptors", help="query descriptors folder, when the query kapture has no features")
+    parser.add_argument("--query-sensors", help="comma-separated cameras: localize only their query images")
+    parser.add_argument("--max-error", type=float, default=LocalizeConfig.max_error, help="RANSAC threshold, px")
+
+
+def add_arguments(parser: argparse.ArgumentParser):
+    add_localizer_arguments(parser)
+    parser.add_argument("--out", required=True, help="output localized query kapture")
+
+
+def run(args):
+    conf = LocalizeConfig(max_error=args.max_error)
+    sensors = args.query_sensors.split(",") if args.query_sensors else None
+    main(args.map, args.query, args.pairs, args.out, args.localizer, args.keypoints, args.descriptors, conf, sensors)

@@ -1,0 +1,84 @@
+"""Query-map image pairs: read a kapture pairs file, or retrieve pairs from global features.
+
+Retrieval uses kapture-localization's own pairing code (L2-normalised global features, cosine
+similarity, top-k map images per query), the code behind ``kapture_compute_image_pairs.py``; the
+global features may live in an orphan folder (``TYPE/global_features``, as in the
+kapture-localization tutorial) covering map and query images.
+"""
+
+import argparse
+from pathlib import Path
+
+import kapture
+import kapture.io.csv as kcsv
+
+from .io_utils import InputError, atomic_file
+from .kapture_io import feature_files, read_structure
+
+
+def read_pairs(path, query_names, map_names):
+    """{query image: [map images, in file order]} for the queries and map images we know."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(path, "no such pairs file")
+    queries, maps = set(query_names), set(map_names)
+    pairs = {}
+    with open(path) as f:
+        for row in kcsv.table_from_file(f):
+            if len(row) < 2:
+                raise InputError(path, f"a line has {len(row)} field(s), expected: query_image, map_image[, score]")
+            query, other = row[0], row[1]
+            if query not in queries and other in queries:  # kapture pairs files are not ordered
+                query, other = other, query
+            if query in queries and other in maps:
+                pairs.setdefault(query, []).append(other)
+    if not pairs:
+        raise InputError(path, "no pair joins a query image to a map image")
+    return pairs
+
+
+def write_pairs(path, pairs, scores=None):
+    rows = [(q, m, f"{(scores or {}).get((q, m), 1.0):.6f}") for q, ms in pairs.items() for m in ms]
+    with atomic_file(path) as tmp, open(tmp, "w") as f:
+        kcsv.table_to_file(f, rows, header="# query_image, map_image, score")
+    return Path(path)
+
+
+def _image_names(kapture_dir):
+    kd = read_structure(kapture_dir)
+    return sorted(name for _, _, name in kapture.flatten(kd.records_camera))
+
+
+def main(map_dir, query_dir, global_features, out, topk=5):
+    from kapture_localization.image_retrieval.pairing import get_image_pairs, get_similarity, stack_global_features
+
+    gf = Path(global_features)
+    config_file = gf / "global_features.txt"
+    if not config_file.is_file():
+        raise InputError(gf, "not a global features folder (no global_features.txt)")
+    config = kcsv.global_features_config_from_file(str(config_file))
+    stacked = []
+    for folder in (query_dir, map_dir):
+        names = _image_names(folder)
+        files = [(n, str(feature_files(kapture.GlobalFeatures, gf, n))) for n in names]
+        missing = [f for _, f in files if not Path(f).is_file()]
+        if missing:
+            raise InputError(missing[0], f"missing: no global feature for an image of {folder}")
+        stacked.append(stack_global_features(config, files))
+    image_pairs = get_image_pairs(get_similarity(*stacked), topk)
+    with atomic_file(out) as tmp, open(tmp, "w") as f:
+        kcsv.table_to_file(f, image_pairs, header="# query_image, map_image, score")
+    print(f"{out}: {len(image_pairs)} pairs (top {topk} per query)")
+    return Path(out)
+
+
+def add_arguments(parser: argparse.ArgumentParser):
+    parser.add_argument("--map", required=True, help="map kapture")
+    parser.add_argument("--query", required=True, help="query kapture")
+    parser.add_argument("--global-features", required=True, help="global features folder for map and query images")
+    parser.add_argument("--out", required=True, help="output pairs file")
+    parser.add_argument("--topk", type=int, default=5, help="map images per query")
+
+
+def run(args):
+    main(args.map, args.query, args.global_features, args.out, args.topk)
