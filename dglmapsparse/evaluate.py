@@ -24,7 +24,7 @@ import kapture
 import numpy as np
 
 from .io_utils import atomic_dir, run_tool, script_path
-from .localize import LocalizeConfig, add_localizer_arguments, localize, write_localized
+from .localize import LocalizeConfig, add_localizer_arguments, config, localize, write_localized
 from .sparsify import read_provenance
 
 logger = logging.getLogger(__name__)
@@ -177,7 +177,7 @@ def add_arguments(parser: argparse.ArgumentParser):
 
 
 def run(args):
-    conf = LocalizeConfig(max_error=args.max_error)
+    conf = config(args)
     labels = {"slice": args.slice} if args.slice else None
     sensors = args.query_sensors.split(",") if args.query_sensors else None
     main(

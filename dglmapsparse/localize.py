@@ -449,6 +449,12 @@ def add_localizer_arguments(parser: argparse.ArgumentParser):
     parser.add_argument("--descriptors", help="query descriptors folder, when the query kapture has no features")
     parser.add_argument("--query-sensors", help="comma-separated cameras: localize only their query images")
     parser.add_argument("--max-error", type=float, default=LocalizeConfig.max_error, help="RANSAC threshold, px")
+    parser.add_argument(
+        "--max-trials",
+        type=int,
+        default=LocalizeConfig.max_num_trials,
+        help="RANSAC trials at most (kapture's default)",
+    )
 
 
 def add_arguments(parser: argparse.ArgumentParser):
@@ -456,7 +462,13 @@ def add_arguments(parser: argparse.ArgumentParser):
     parser.add_argument("--out", required=True, help="output localized query kapture")
 
 
+def config(args):
+    if args.max_error <= 0 or args.max_trials < LocalizeConfig.min_num_trials:
+        raise InputError("--max-error/--max-trials", f"need > 0 px and >= {LocalizeConfig.min_num_trials} trials")
+    return LocalizeConfig(max_error=args.max_error, max_num_trials=args.max_trials)
+
+
 def run(args):
-    conf = LocalizeConfig(max_error=args.max_error)
+    conf = config(args)
     sensors = args.query_sensors.split(",") if args.query_sensors else None
     main(args.map, args.query, args.pairs, args.out, args.localizer, args.keypoints, args.descriptors, conf, sensors)
