@@ -1,0 +1,58 @@
+"""Ground-truth labels L_gt for training (paper Sec. 3.3): the K-Cover ILP on the visibility of
+the *training* queries localized on the full map (the graph's query set ``--queries``, default
+``train``), with n_desired = 500 as in the paper. Written into the graph folder as
+``labels_NAME.npz`` (``label``: uint8 per point, 1 = selected) and ``labels_NAME.json`` (the
+ILP's parameters, status, objective and gap); the graph's own files are not touched.
+"""
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+from .graph import load_graph
+from .io_utils import InputError, atomic_file
+from .select_points import add_kcover_arguments, kcover_config, query_visibility, solve_kcover
+
+
+def main(graph_dir, queries="train", n_desired=500, conf=None):
+    from .kcover import KCoverConfig
+
+    conf = conf or KCoverConfig()
+    g, meta = load_graph(graph_dir)
+    if queries not in meta["queries"]:
+        raise InputError(graph_dir, f"no localized query set {queries!r} (has {sorted(meta['queries'])})")
+    n_p = g.num_nodes("point")
+    if not 0 < n_desired <= n_p:
+        raise InputError("--n-desired", f"{n_desired} is not in 1..{n_p} (the map's points)")
+    points, info = solve_kcover(query_visibility(graph_dir, queries, n_p), n_desired, conf, f"queries {queries}")
+    label = np.zeros(n_p, dtype=np.uint8)
+    label[points] = 1
+    base = f"labels_{queries}"
+    with atomic_file(f"{graph_dir}/{base}.npz") as tmp:
+        with open(tmp, "wb") as f:
+            np.savez(f, label=label)
+    with atomic_file(f"{graph_dir}/{base}.json") as tmp:
+        tmp.write_text(
+            json.dumps(dict(queries=queries, n_desired=n_desired, n_map_points=n_p, **info), indent=1) + "\n"
+        )
+    print(f"{graph_dir}/{base}.npz: {int(label.sum())} of {n_p} points labelled 1, gap {info['gap']:.2%}")
+    return label, info
+
+
+def load_labels(graph_dir, queries="train"):
+    path = Path(graph_dir) / f"labels_{queries}.npz"
+    if not path.is_file():
+        raise InputError(path, "no labels: run `dglmapsparse label`")
+    with np.load(path) as z:
+        return z["label"]
+
+
+def add_arguments(parser: argparse.ArgumentParser):
+    add_kcover_arguments(parser, n_desired=500)  # the paper's label budget
+    parser.add_argument("--queries", default="train", help="the graph's localized query set (training queries)")
+
+
+def run(args):
+    main(args.graph, args.queries, args.n_desired, kcover_config(args))

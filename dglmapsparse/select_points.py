@@ -1,0 +1,116 @@
+"""Select the points a sparsified map keeps: the paper's baselines (Table 1).
+
+``random``: n_desired points uniformly (``--seed``). ``ilp-map``: the K-Cover ILP (``kcover``)
+on the map's own visibility (which map images observe which points) — the classic baseline.
+``ilp-query``: the same ILP on the visibility of localized queries (``--queries``, default
+``test``: the inlier 2D-3D matches of the test queries localized on the full map, stored in the
+graph folder by ``graph --queries test=...``) — the unreachable ideal of Table 1. The output is a
+selection file for ``sparsify``; its ``info`` holds the solver's status, objective, bound and gap.
+"""
+
+import argparse
+import logging
+import sys
+import time
+
+import numpy as np
+
+from . import kcover
+from .graph import VISIBILITY, load_graph, load_query_arrays
+from .io_utils import InputError
+from .sparsify import Selection, write_selection
+
+logger = logging.getLogger(__name__)
+
+METHODS = ("random", "ilp-map", "ilp-query")
+
+
+def map_visibility(g):
+    """Binary (map images × points) matrix of the graph's visibility edges."""
+    kp, point = (t.numpy() for t in g.edges(etype=VISIBILITY))
+    image = g.nodes["keypoint"].data["image"].numpy()[kp]
+    return kcover.visibility_matrix(image, point, g.num_nodes("image"), g.num_nodes("point"))
+
+
+def query_visibility(graph_dir, name, n_points):
+    """Binary (query images × points) matrix of a localized query set's inlier matches."""
+    q = load_query_arrays(graph_dir, name)
+    return kcover.visibility_matrix(q["image"], q["point"], len(q["image_names"]), n_points)
+
+
+def solve_kcover(a, n_desired, conf, what):
+    res = kcover.solve(a, n_desired, conf)
+    info = dict(
+        solver=res.solver, status=res.status, objective=res.objective, bound=res.bound, gap=res.gap,
+        build_seconds=round(res.build_seconds, 3), solve_seconds=round(res.solve_seconds, 3), visibility=what,
+        **res.info,
+    )  # fmt: skip
+    if res.status == "time limit":
+        print(
+            f"dglmapsparse: {conf.solver} hit the {conf.time_limit:g} s time limit: keeping its best selection, "
+            f"{res.gap:.2%} from the bound",
+            file=sys.stderr,
+        )
+    return res.points, info
+
+
+def select(method, graph_dir, n_desired, conf=None, seed=0, queries="test"):
+    """A ``Selection`` of ``n_desired`` points of the graph's map by ``method``."""
+    if method not in METHODS:
+        raise InputError("--method", f"{method!r}: choose from {METHODS}")
+    conf = conf or kcover.KCoverConfig()
+    g, meta = load_graph(graph_dir)
+    n_p = g.num_nodes("point")
+    if n_p == 0:
+        raise InputError(graph_dir, "the map has no points: nothing to select")
+    if not 0 < n_desired <= n_p:
+        raise InputError("--n-desired", f"{n_desired} is not in 1..{n_p} (the map's points)")
+    t0 = time.perf_counter()
+    if method == "random":
+        points, info = np.random.default_rng(seed).choice(n_p, n_desired, replace=False), {}
+    elif method == "ilp-map":
+        points, info = solve_kcover(map_visibility(g), n_desired, conf, "map")
+    else:
+        if queries not in meta["queries"]:
+            raise InputError(graph_dir, f"no localized query set {queries!r} (has {sorted(meta['queries'])})")
+        points, info = solve_kcover(query_visibility(graph_dir, queries, n_p), n_desired, conf, f"queries {queries}")
+    info["seconds"] = round(time.perf_counter() - t0, 3)
+    return Selection(np.sort(points), method, n_desired, seed, n_p, info)
+
+
+def main(method, graph_dir, n_desired, out, conf=None, seed=0, queries="test"):
+    sel = select(method, graph_dir, n_desired, conf, seed, queries)
+    write_selection(out, sel)
+    extra = ""
+    if "objective" in sel.info:
+        extra = f", objective {sel.info['objective']:.6g}, gap {sel.info['gap']:.2%} ({sel.info['status']})"
+    print(f"{out}: {method}, {len(sel.points)} of {sel.n_map_points} points{extra}, {sel.info['seconds']:.1f} s")
+    return sel
+
+
+def add_kcover_arguments(parser: argparse.ArgumentParser, n_desired=None):
+    d = kcover.KCoverConfig
+    parser.add_argument("--graph", required=True, help="graph folder (dglmapsparse graph)")
+    parser.add_argument(
+        "--n-desired", type=int, required=n_desired is None, default=n_desired, help="number of points to keep"
+    )
+    parser.add_argument("--b", type=int, default=d.b, help="points each image should keep (K)")
+    parser.add_argument("--slack-weight", type=float, default=d.slack_weight, help="λ, cost of a missing point")
+    parser.add_argument("--solver", choices=kcover.SOLVERS, default=d.solver)
+    parser.add_argument("--time-limit", type=float, default=d.time_limit, help="seconds; the best incumbent is kept")
+
+
+def kcover_config(args):
+    return kcover.KCoverConfig(b=args.b, slack_weight=args.slack_weight, solver=args.solver, time_limit=args.time_limit)
+
+
+def add_arguments(parser: argparse.ArgumentParser):
+    parser.add_argument("--method", choices=METHODS, required=True)
+    add_kcover_arguments(parser)
+    parser.add_argument("--seed", type=int, default=0, help="random's seed (recorded for every method)")
+    parser.add_argument("--queries", default="test", help="ilp-query: the graph's localized query set")
+    parser.add_argument("--out", required=True, help="output selection file (JSON)")
+
+
+def run(args):
+    main(args.method, args.graph, args.n_desired, args.out, kcover_config(args), args.seed, args.queries)

@@ -1,0 +1,166 @@
+"""K-Cover ILP: optimum against brute force, solvers against each other, inputs, the select/label CLI."""
+
+import itertools
+import json
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+from conftest import run_cli
+
+from dglmapsparse import kcover, localize, sparsify
+from dglmapsparse.io_utils import InputError
+
+
+def brute_force(a, n, conf):
+    """Best objective over every n-subset of points, computed without the solvers."""
+    a = np.asarray(a.todense())
+    a = a[a.sum(axis=1) > 0]
+    c = a.sum(axis=0)
+    q = c.max() - c
+    best = np.inf
+    for subset in itertools.combinations(range(a.shape[1]), n):
+        s = list(subset)
+        cost = q[s].sum() + conf.slack_weight * np.maximum(0, conf.b - a[:, s].sum(axis=1)).sum()
+        best = min(best, cost)
+    return best
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_solvers_reach_the_brute_force_optimum(seed):
+    rng = np.random.default_rng(seed)
+    a = sp.csr_matrix((rng.random((7, 11)) < 0.4).astype(float))
+    n = int(rng.integers(2, 6))
+    # λ small enough that trading coverage against counts matters, so the optimum is not trivial
+    conf = kcover.KCoverConfig(b=2, slack_weight=float(rng.choice([0.5, 1.5, 4.0])))
+    expected = brute_force(a, n, conf)
+    for solver in ("cbc", "highs"):
+        conf.solver = solver
+        res = kcover.solve(a, n, conf)
+        assert len(res.points) == n and res.status == "optimal"
+        assert res.objective == pytest.approx(expected), solver
+        assert res.objective == pytest.approx(kcover.objective(a, res.points, conf))
+    conf.solver = "lp-round"
+    res = kcover.solve(a, n, conf)
+    assert res.bound <= expected + 1e-9 <= res.objective + 2e-9  # a certified bound and a feasible selection
+
+
+def test_cbc_and_highs_agree_on_a_larger_instance():
+    rng = np.random.default_rng(7)
+    a = sp.csr_matrix((rng.random((120, 1500)) < 0.03).astype(float))
+    objectives = {}
+    for solver in kcover.SOLVERS:
+        res = kcover.solve(a, 150, kcover.KCoverConfig(b=4, slack_weight=50.0, solver=solver, time_limit=60))
+        objectives[solver] = res.objective
+        assert len(np.unique(res.points)) == 150 and res.gap < 1e-3, (solver, res.gap)
+    assert objectives["cbc"] == pytest.approx(objectives["highs"])
+    assert objectives["lp-round"] >= objectives["highs"] - 1e-6
+
+
+def test_images_without_points_are_dropped_and_counted():
+    a = sp.csr_matrix(np.array([[1, 1, 0], [0, 0, 0], [0, 1, 1]], dtype=float))
+    res = kcover.solve(a, 2, kcover.KCoverConfig(b=1, slack_weight=10.0))
+    assert res.info["n_images_without_points"] == 1 and res.info["n_images"] == 2
+    # counts over the two images that see points: c = (1, 2, 1), q = (1, 0, 1); point 1 and either other
+    assert 1 in res.points and res.objective == pytest.approx(1.0)
+
+
+@pytest.mark.parametrize(
+    "a, n, kw, problem",
+    [
+        (np.zeros((3, 0)), 1, {}, "no visible points"),
+        (np.zeros((3, 4)), 1, {}, "no visible points"),
+        (np.eye(3), 4, {}, "4 is not in 1..3"),
+        (np.eye(3), 0, {}, "0 is not in 1..3"),
+        (np.eye(3), 2, {"b": 0}, "must be positive"),
+        (np.eye(3), 2, {"slack_weight": -1.0}, "must be positive"),
+    ],
+)
+def test_bad_kcover_inputs(a, n, kw, problem):
+    with pytest.raises(InputError, match=problem):
+        kcover.solve(sp.csr_matrix(a), n, kcover.KCoverConfig(**kw))
+
+
+def test_time_limit_keeps_the_incumbent_or_says_there_is_none():
+    rng = np.random.default_rng(3)
+    a = sp.csr_matrix((rng.random((400, 20000)) < 0.01).astype(float))
+    conf = kcover.KCoverConfig(b=30, slack_weight=1000.0, solver="highs", time_limit=0.05)
+    try:
+        res = kcover.solve(a, 1000, conf)
+    except InputError as e:
+        assert "found no feasible selection in 0.05 s" in str(e)
+    else:
+        assert res.status == "time limit" and len(res.points) == 1000 and res.gap > 0
+
+
+@pytest.fixture(scope="module")
+def tiny_graph(synth_tiny, tmp_path_factory):
+    """The tiny slice's graph with training (cam0) and test (cam1) queries localized on the full map."""
+    slice0 = synth_tiny / "slice0"
+    root = tmp_path_factory.mktemp("kcover")
+    sets = {}
+    for name, cam in (("train", "cam0"), ("test", "cam1")):
+        localize.main(
+            slice0 / "map", slice0 / "query", slice0 / "pairs_query_map.txt", root / name, sensors=[cam]
+        )  # fmt: skip
+        sets[name] = root / name
+    from dglmapsparse import graph
+
+    graph.main(slice0 / "map", root / "graph", sets, splits=["cam0=train", "cam1=test"])
+    return root / "graph"
+
+
+def test_select_cli_feeds_sparsify(tiny_graph, synth_tiny, tmp_path):
+    map_dir = synth_tiny / "slice0" / "map"
+    counts = {}
+    for method in ("random", "ilp-map", "ilp-query"):
+        out = tmp_path / f"{method}.json"
+        result = run_cli("select", "--method", method, "--graph", tiny_graph, "--n-desired", 150, "--out", out)
+        assert result.returncode == 0, result.stderr
+        sel = sparsify.read_selection(out)
+        assert sel.method == method and sel.budget == 150 and len(sel.points) == 150
+        if method != "random":
+            assert sel.info["status"] == "optimal" and sel.info["gap"] < 1e-6
+        sparsify.main(map_dir, out, tmp_path / f"map_{method}")
+        counts[method] = json.loads((tmp_path / f"map_{method}" / "sparsify.json").read_text())["n_kpts"]
+    # ILP(map) keeps the most observed points, so its map is the largest at a fixed point budget
+    assert counts["ilp-map"] > counts["random"]
+
+
+def test_ilp_map_prefers_observed_points_and_covers_images(tiny_graph):
+    from dglmapsparse import graph, select_points
+
+    g, _ = graph.load_graph(tiny_graph)
+    conf = kcover.KCoverConfig(b=5, slack_weight=1000.0)
+    sel = select_points.select("ilp-map", tiny_graph, 200, conf)
+    a = select_points.map_visibility(g)
+    covered = np.asarray(a[:, sel.points].sum(axis=1)).ravel()
+    assert covered.min() >= 5  # 200 points can give every image its 5
+    n_obs = g.nodes["point"].data["n_obs"].numpy()
+    assert n_obs[sel.points].mean() > n_obs.mean()
+
+
+def test_label_writes_labels_into_the_graph_folder(tiny_graph):
+    result = run_cli("label", "--graph", tiny_graph, "--n-desired", 100, "--solver", "cbc")
+    assert result.returncode == 0, result.stderr
+    from dglmapsparse import labels
+
+    label = labels.load_labels(tiny_graph, "train")
+    info = json.loads((tiny_graph / "labels_train.json").read_text())
+    assert label.sum() == 100 and info["status"] == "optimal" and info["visibility"] == "queries train"
+    q = np.load(tiny_graph / "queries_train.npz")
+    assert set(np.flatnonzero(label)) <= set(q["point"].tolist())  # only points the queries matched
+
+
+def test_bad_select_inputs(tiny_graph, tmp_path):
+    args = ["select", "--graph", tiny_graph, "--out", tmp_path / "s.json"]
+    for extra, problem in [
+        (["--method", "ilp-map", "--n-desired", 10**6], "is not in 1..1061"),
+        (["--method", "ilp-map", "--n-desired", 10, "--b", -3], "--b: must be positive"),
+        (["--method", "ilp-query", "--n-desired", 10, "--queries", "val"], "no localized query set 'val'"),
+    ]:
+        result = run_cli(*args, *extra)
+        assert result.returncode == 2 and problem in result.stderr, result.stderr
+    result = run_cli("select", "--graph", tmp_path, "--method", "random", "--n-desired", 3, "--out", tmp_path / "x")
+    assert result.returncode == 2 and "not a graph folder" in result.stderr
+    assert not (tmp_path / "s.json").exists()
