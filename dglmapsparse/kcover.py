@@ -31,6 +31,14 @@ logger = logging.getLogger(__name__)
 SOLVERS = ("cbc", "highs", "lp-round")
 
 
+class NoSolution(InputError):
+    """The solver stopped (time limit) without any feasible selection."""
+
+    def __init__(self, problem, build_seconds, solve_seconds):
+        super().__init__("--time-limit", problem + "; try --solver lp-round")
+        self.build_seconds, self.solve_seconds = build_seconds, solve_seconds
+
+
 @dataclass
 class KCoverConfig:
     b: int = 30  # points each image should keep (paper: 30)
@@ -188,10 +196,7 @@ def _solve_highs(a, q, n_desired, conf):
     status = h.getModelStatus()
     info = h.getInfo()
     if info.primal_solution_status != highspy.SolutionStatus.kSolutionStatusFeasible.value:
-        raise InputError(
-            "--time-limit",
-            f"HiGHS found no feasible selection in {conf.time_limit:g} s ({status}); try --solver lp-round",
-        )
+        raise NoSolution(f"HiGHS found no feasible selection in {conf.time_limit:g} s ({status})", build_s, solve_s)
     x = np.asarray(h.getSolution().col_value)[: a.shape[1]]
     points = np.sort(np.argsort(-x, kind="stable")[:n_desired])
     optimal = status == highspy.HighsModelStatus.kOptimal
@@ -208,7 +213,7 @@ def _solve_lp_round(a, q, n_desired, conf):
     h, build_s, solve_s = _run_highs(a, q, n_desired, conf, integer=False)
     status = h.getModelStatus()
     if status != highspy.HighsModelStatus.kOptimal:
-        raise InputError("--time-limit", f"HiGHS did not solve the LP relaxation in {conf.time_limit:g} s ({status})")
+        raise NoSolution(f"HiGHS did not solve the LP relaxation in {conf.time_limit:g} s ({status})", build_s, solve_s)
     x = np.asarray(h.getSolution().col_value)[: a.shape[1]]
     # the LP optimum is integral but for a few points (at most one per tight row): keep the
     # largest values, ties to the most observed point
@@ -250,9 +255,7 @@ def _solve_cbc(a, q, n_desired, conf):
     values = np.array([v.varValue if v.varValue is not None else 0.0 for v in x])
     # sol_status 1: proved optimal, 2: an integer solution, stopped before the proof
     if prob.sol_status not in (pulp.LpSolutionOptimal, pulp.LpSolutionIntegerFeasible):
-        raise InputError(
-            "--time-limit", f"CBC found no feasible selection in {conf.time_limit:g} s; try --solver lp-round"
-        )
+        raise NoSolution(f"CBC found no feasible selection in {conf.time_limit:g} s", t1 - t0, t2 - t1)
     points = np.sort(np.argsort(-values, kind="stable")[:n_desired])
     optimal = prob.sol_status == pulp.LpSolutionOptimal
     found = re.search(r"Lower bound:\s+([-\d.eE+]+)", text)

@@ -14,7 +14,6 @@ import time
 from pathlib import Path
 
 from dglmapsparse import kcover, synth
-from dglmapsparse.io_utils import InputError
 from dglmapsparse.kapture_io import feature_types, image_set, read_kapture, read_observations
 
 
@@ -44,15 +43,18 @@ def main(map_dir, n_desired, time_limit, solvers, out=None):
                 build_s=res.build_seconds, solve_s=res.solve_seconds, objective=res.objective, bound=res.bound,
                 gap=res.gap, status=res.status, total_s=time.perf_counter() - t,
             )  # fmt: skip
-        except InputError as e:
-            rows[solver] = dict(status=f"no solution: {e.problem}", total_s=time.perf_counter() - t)
+        except kcover.NoSolution as e:
+            rows[solver] = dict(
+                build_s=e.build_seconds, solve_s=e.solve_seconds, status=f"no solution: {e.problem}",
+                total_s=time.perf_counter() - t,
+            )  # fmt: skip
         r = rows[solver]
         if "objective" in r:
             print(f"  {solver:9s} build {r['build_s']:6.1f} s  solve {r['solve_s']:6.1f} s"
                   f"  objective {r['objective']:.6g}  bound {r['bound']:.6g}  gap {r['gap']:.3%}  ({r['status']})",
                   flush=True)  # fmt: skip
         else:
-            print(f"  {solver:9s} {r['status']} ({r['total_s']:.1f} s)", flush=True)
+            print(f"  {solver:9s} build {r['build_s']:6.1f} s  solve {r['solve_s']:6.1f} s  {r['status']}", flush=True)
     if out:
         Path(out).write_text(json.dumps(rows, indent=1) + "\n")
     return rows

@@ -1,13 +1,16 @@
 """Experiment driver: chains the pipeline stages and writes a report into a run folder.
 
-    run_experiment.sh [synthetic] [--preset small] [--world-seed 0] [--out DIR] [--quick]
+    run_experiment.sh [synthetic] [--preset small] [--world-seed 0] [--seeds 0,1,2]
+                      [--methods random,ilp-map,ilp-query] [--budgets N,N,...] [--out DIR] [--quick]
     run_experiment.sh samples      the bundled kapture samples through the real pipelines
     run_experiment.sh slice4       Extended CMU Seasons slice 4 (not implemented yet)
 
-The default generates the synthetic long-term street benchmark, builds each slice's graph with
-the paper's split (camera 0 of every slice: train; camera 1 of slice 0: val; of the others:
-test) and draws slice 0 from above. Localization, the baselines and the GNN are open issues and
-are reported as missing rather than faked. Finished stages are reused on a rerun.
+The default generates the synthetic long-term street benchmark with the paper's split (camera 0
+of every slice: train; camera 1 of slice 0: val; of the others: test), localizes the training
+and held-out queries on each full map, builds each slice's graph with them and the K-Cover
+labels, then runs the baselines (``baselines.py``: select → sparsify → evaluate over budgets and
+seeds) and writes ``results.json``, ``recall_vs_kpts.png`` and ``report.md``. The GNN is a later
+issue and is reported as missing rather than faked. Finished stages are reused on a rerun.
 """
 
 import argparse
@@ -17,28 +20,17 @@ import sys
 import time
 from pathlib import Path
 
+import baselines
 import numpy as np
+from baselines import stage
 
 from dglmapsparse import graph, localize_reference, plot_world, sampler, synth, triangulate
 
 ROOT = Path(__file__).resolve().parents[1]
 SAMPLES = Path(os.environ.get("DGLMAPSPARSE_SAMPLES", ROOT.parent / "shared" / "data" / "kapture-samples"))
-NOT_YET = [
-    "sparsified kapture export and recall-vs-#kpts evaluation",
-    "K-Cover ILP labels and the Random / ILP(map) / ILP(query) baselines",
-    "the GNN and its training",
-]
-
-
-def stage(name, out, fn, timings):
-    """Run ``fn`` unless its output folder exists (outputs are written atomically)."""
-    if Path(out).exists():
-        print(f"[{name}] reusing {out}")
-        return
-    print(f"[{name}] ...", flush=True)
-    t = time.perf_counter()
-    fn()
-    timings[name] = time.perf_counter() - t
+NOT_YET = ["the GNN and its training (methods gat-sum, gat-mean, graphconv, sage, ...)"]
+METHODS = ("random", "ilp-map", "ilp-query")
+BUDGETS = {"tiny": [100, 200, 400], "small": [125, 250, 500, 1000, 2000, 4000], "paper": [5000, 10000, 20000, 40000]}
 
 
 def samples_run(out: Path):
@@ -125,12 +117,14 @@ def samples_run(out: Path):
     print(f"report: {out / 'report.md'}")
 
 
-def synthetic_run(out: Path, preset: str, world_seed: int):
+def synthetic_run(out: Path, preset: str, world_seed: int, methods, budgets, seeds):
+    t_start = time.perf_counter()
     timings = {}
     world = out / "world"
     stage(f"synth --preset {preset} --seed {world_seed}", world, lambda: synth.main(preset, world_seed, world), timings)
     info = json.loads((world / "world.json").read_text())
     slices = sorted(info["slices"])
+    records, _ = baselines.run(out, world, slices, methods, budgets, seeds, timings=timings)
     report = [f"# dglmapsparse: synthetic benchmark, preset {preset}, world seed {world_seed}", ""]
     report += [
         "| slice | map images | query images | map points | map kpts | split of camera 1 |",
@@ -138,12 +132,6 @@ def synthetic_run(out: Path, preset: str, world_seed: int):
     ]
     for k, name in enumerate(slices):
         held_out = "val" if k == 0 and len(slices) > 1 else "test"
-        stage(
-            f"graph {name}",
-            out / "graphs" / name,
-            lambda: graph.main(world / name / "map", out / "graphs" / name, splits=["cam0=train", f"cam1={held_out}"]),
-            timings,
-        )
         s = info["slices"][name]
         report.append(
             f"| {name} | {s['n_map_images']} | {s['n_query_images']} | {s['n_map_points']} | "
@@ -159,15 +147,55 @@ def synthetic_run(out: Path, preset: str, world_seed: int):
     for name in slices:
         mean = info["slices"][name]["mean_map_obs_per_class"]
         report.append(f"| {name} | " + " | ".join(f"{mean[c]:.1f}" for c in synth.CLASSES) + " |")
+    test = sorted({r["slice"] for r in records})
+    lines, table1, _ = baselines.tables(records, budgets, methods)
+    report += [
+        "",
+        f"## Baselines on the test slices ({', '.join(test)}; camera 1 queries, fast localizer)",
+        "",
+        f"Recall per point budget, averaged over test slices (and seeds {','.join(map(str, seeds))} for random)"
+        " weighted by their number of queries; #kpts is the sparsified map's size:",
+        "",
+        *lines,
+        "",
+        "Recall at fixed map sizes (each curve interpolated linearly, then averaged as in the paper's Table 1):",
+        "",
+        *table1,
+        "",
+        "![recall against map size](recall_vs_kpts.png)",
+        "",
+    ]
+    if test:
+        mix = baselines.class_mix(out, world, test[0], budgets[:2], methods, seeds[0])
+        report += [f"What each method keeps on {test[0]} (share of each hidden class; analysis only):", "", *mix, ""]
     figure = out / f"{slices[0]}_from_above.png"
     if not figure.exists():
         plot_world.main(world / slices[0], figure, x_range=(0, 100))
-    report += ["", f"![{slices[0]} from above]({figure.name})", ""]
-    report += ["## Stage times (s)", ""] + [f"- {k}: {v:.1f}" for k, v in timings.items()] + [""]
+    report += [f"![{slices[0]} from above]({figure.name})", ""]
+    report += ["## Stage times (s)", ""] + [f"- {k}: {v:.1f}" for k, v in baselines.summarize(timings).items()] + [""]
+    report += [
+        f"This run: {time.perf_counter() - t_start:.0f} s (stages reused from an earlier run are not timed).",
+        "",
+    ]
     report += ["## Not there yet", ""] + [f"- {x}" for x in NOT_YET] + [""]
     (out / "report.md").write_text("\n".join(report))
     print("\n".join(report))
     print(f"report: {out / 'report.md'}")
+
+
+def int_list(text):
+    try:
+        return [int(x) for x in text.split(",") if x]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a comma-separated list of integers: {text!r}")
+
+
+def method_list(text):
+    methods = [m for m in text.split(",") if m]
+    unknown = sorted(set(methods) - set(METHODS))
+    if unknown or not methods:
+        raise argparse.ArgumentTypeError(f"unknown method(s) {unknown}; choose from {','.join(METHODS)}")
+    return methods
 
 
 def main(argv=None):
@@ -175,6 +203,9 @@ def main(argv=None):
     parser.add_argument("dataset", nargs="?", default="synthetic", choices=["synthetic", "samples", "slice4"])
     parser.add_argument("--preset", default="small", choices=sorted(synth.PRESETS))
     parser.add_argument("--world-seed", type=int, default=0)
+    parser.add_argument("--seeds", type=int_list, default=[0, 1, 2], help="selection (random) seeds")
+    parser.add_argument("--methods", type=method_list, default=list(METHODS))
+    parser.add_argument("--budgets", type=int_list, help="points to keep (default: per preset)")
     parser.add_argument("--quick", action="store_true", help="the tiny preset")
     parser.add_argument("--out", type=Path, help="run folder (default: runs/<dataset>[-<preset>-<seed>])")
     args = parser.parse_args(argv)
@@ -188,7 +219,7 @@ def main(argv=None):
     print("run_experiment: not implemented yet, so not run:\n  - " + "\n  - ".join(NOT_YET))
     out = (args.out or ROOT / "runs" / f"synthetic-{preset}-{args.world_seed}").absolute()
     out.mkdir(parents=True, exist_ok=True)
-    synthetic_run(out, preset, args.world_seed)
+    synthetic_run(out, preset, args.world_seed, args.methods, args.budgets or BUDGETS[preset], args.seeds)
 
 
 if __name__ == "__main__":

@@ -88,7 +88,7 @@ def test_time_limit_keeps_the_incumbent_or_says_there_is_none():
     try:
         res = kcover.solve(a, 1000, conf)
     except InputError as e:
-        assert "found no feasible selection in 0.05 s" in str(e)
+        assert "found no feasible selection in 0.05 s" in str(e) and "lp-round" in str(e)
     else:
         assert res.status == "time limit" and len(res.points) == 1000 and res.gap > 0
 

@@ -1,0 +1,238 @@
+"""The baselines study of one synthetic (or any kapture) benchmark, stage by stage.
+
+Per slice: localize the training queries (camera 0) and the held-out queries (camera 1) on the
+full map, build the graph with both query sets, write the K-Cover labels; then, on the test
+slices, for each method × budget × seed: select → sparsify → evaluate (fast localizer) the test
+queries. Every stage writes its output atomically and is skipped when that output exists.
+``collect`` gathers the records into ``results.json``; ``report`` draws recall against #kpts and
+writes the markdown tables.
+"""
+
+import json
+import shutil
+import time
+from pathlib import Path
+
+import numpy as np
+
+from dglmapsparse import evaluate, graph, kcover, labels, localize, select_points, sparsify
+
+DETERMINISTIC = {"ilp-map", "ilp-query"}  # run once, with the first seed
+RECORD_KEYS = ("method", "slice", "seed", "budget", "n_points", "n_kpts", "recall", "n_queries", "n_localized")
+
+
+def stage(name, out, fn, timings):
+    """Run ``fn`` unless its output exists (outputs are written atomically)."""
+    if Path(out).exists():
+        print(f"[{name}] reusing {out}")
+        return False
+    print(f"[{name}] ...", flush=True)
+    t = time.perf_counter()
+    fn()
+    timings[name] = round(time.perf_counter() - t, 1)
+    return True
+
+
+def prepare_slice(out, slice_dir, name, held_out, timings, n_labels=500):
+    """Localized query sets, the graph with them, and the labels of one slice; returns the graph."""
+    loc = out / "localized" / name
+    pairs = slice_dir / "pairs_query_map.txt"
+    for split, cam in (("train", "cam0"), (held_out, "cam1")):
+        stage(
+            f"localize {name} {split} queries ({cam}) on the full map",
+            loc / split,
+            lambda: localize.main(slice_dir / "map", slice_dir / "query", pairs, loc / split, sensors=[cam]),
+            timings,
+        )
+    gdir = out / "graphs" / name
+    stage(
+        f"graph {name}",
+        gdir,
+        lambda: graph.main(
+            slice_dir / "map", gdir, {"train": loc / "train", held_out: loc / held_out},
+            splits=["cam0=train", f"cam1={held_out}"],
+        ),  # fmt: skip
+        timings,
+    )
+    if not (gdir / "labels_train.npz").exists():
+        t = time.perf_counter()
+        labels.main(gdir, "train", n_labels)
+        timings[f"label {name}"] = round(time.perf_counter() - t, 1)
+    return gdir
+
+
+def evaluate_slice(out, slice_dir, name, gdir, methods, budgets, seeds, conf, timings):
+    """Full map, then every method × budget × seed on the slice's test queries (camera 1)."""
+    pairs = slice_dir / "pairs_query_map.txt"
+    evals = out / "evals" / name
+    stage(
+        f"evaluate {name} full map",
+        evals / "full",
+        lambda: evaluate.main(
+            slice_dir / "map", slice_dir / "query", pairs, evals / "full", labels={"slice": name}, sensors=["cam1"]
+        ),
+        timings,
+    )
+    for budget in budgets:
+        for method in methods:
+            for seed in seeds[:1] if method in DETERMINISTIC else seeds:
+                tag = f"{method}-{budget}-s{seed}"
+                if (evals / tag).exists():
+                    continue
+                sel = out / "selections" / name / f"{tag}.json"
+                stage(
+                    f"select {name} {tag}",
+                    sel,
+                    lambda: select_points.main(method, gdir, budget, sel, conf, seed, queries="test"),
+                    timings,
+                )
+                sparse = out / "tmp" / name / tag
+                t = time.perf_counter()
+                sparsify.main(slice_dir / "map", sel, sparse)
+                evaluate.main(sparse, slice_dir / "query", pairs, evals / tag, labels={"slice": name}, sensors=["cam1"])
+                shutil.rmtree(sparse)  # sparsified maps are cheap to rebuild from the selection
+                timings[f"sparsify+evaluate {name} {tag}"] = round(time.perf_counter() - t, 1)
+
+
+def collect(out):
+    """``results.json``: one record per method × slice × seed × budget (and the full maps)."""
+    records = []
+    for path in sorted((out / "evals").glob("*/*/results.json")):
+        rec = json.loads(path.read_text())
+        row = {k: rec.get(k) for k in RECORD_KEYS}
+        row["localizer"], row["seconds"], row["eval"] = rec["localizer"], rec["seconds"], str(path.parent)
+        row["mean_matches"] = float(np.mean([q["n_matches"] for q in rec["queries"]]))
+        records.append(row)
+    (out / "results.json").write_text(json.dumps(records, indent=1) + "\n")
+    return records
+
+
+def plot(records, png):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    keys = list(evaluate.THRESHOLDS)
+    fig, axes = plt.subplots(1, len(keys), figsize=(5 * len(keys), 4), sharey=True)
+    methods = sorted({r["method"] for r in records if r["method"] != "full"})
+    colours = dict(zip(methods, plt.rcParams["axes.prop_cycle"].by_key()["color"]))
+    for ax, key in zip(axes, keys):
+        for (method, sl, seed), rs in _curves(records).items():
+            if method == "full":
+                ax.scatter([r["n_kpts"] for r in rs], [r["recall"][key] for r in rs], marker="*", c="k", s=60)
+                continue
+            rs = sorted(rs, key=lambda r: r["n_kpts"])
+            ax.plot([r["n_kpts"] for r in rs], [r["recall"][key] for r in rs], "o-", c=colours[method], alpha=0.7,
+                    label=method if (sl, seed) == _first(records, method) else None)  # fmt: skip
+        ax.set_xscale("log")
+        ax.set_xlabel("map size (#kpts)")
+        ax.set_title(f"recall {key.replace('_', ', ').replace('m,', ' m,').replace('deg', '°')}")
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("recall (test queries)")
+    axes[0].legend()
+    fig.tight_layout()
+    fig.savefig(png, dpi=110)
+    plt.close(fig)
+
+
+def _curves(records):
+    curves = {}
+    for r in records:
+        curves.setdefault((r["method"], r["slice"], r["seed"]), []).append(r)
+    return curves
+
+
+def _first(records, method):
+    return min((r["slice"], r["seed"]) for r in records if r["method"] == method)
+
+
+def tables(records, budgets, methods):
+    """Markdown: recall per method and budget (weighted over test slices), and at fixed #kpts."""
+    keys = list(evaluate.THRESHOLDS)
+    lines = ["| method | budget (points) | #kpts (mean) | " + " | ".join(keys) + " | runs |"]
+    lines.append("|---" * (len(keys) + 4) + "|")
+    for budget in budgets:
+        for method in methods:
+            rs = [r for r in records if r["method"] == method and r["budget"] == budget and r["recall"]]
+            if not rs:
+                continue
+            w = np.array([r["n_queries"] for r in rs], dtype=float)
+            rec = [np.average([r["recall"][k] for r in rs], weights=w) for k in keys]
+            kpts = np.mean([r["n_kpts"] for r in rs])
+            lines.append(
+                f"| {method} | {budget} | {kpts:,.0f} | " + " | ".join(f"{v:.3f}" for v in rec) + f" | {len(rs)} |"
+            )
+    full = [r for r in records if r["method"] == "full"]
+    if full:
+        w = np.array([r["n_queries"] for r in full], dtype=float)
+        rec = [np.average([r["recall"][k] for r in full], weights=w) for k in keys]
+        kpts = np.mean([r["n_kpts"] for r in full])
+        lines.append(f"| full map | all | {kpts:,.0f} | " + " | ".join(f"{v:.3f}" for v in rec) + f" | {len(full)} |")
+    # Table 1 style: each curve interpolated at fixed #kpts inside every curve's measured range
+    sparse = [r for r in records if r["method"] != "full" and r["recall"]]
+    curves = _curves(sparse).values()
+    lo, hi = max(min(r["n_kpts"] for r in rs) for rs in curves), min(max(r["n_kpts"] for r in rs) for rs in curves)
+    lo, hi = np.ceil(lo / 100) * 100, np.floor(hi / 100) * 100  # round numbers inside the range
+    at = np.unique(np.round(np.geomspace(lo, hi, 4), -2)) if hi > lo else np.array([])
+    at = np.clip(at, lo, hi)
+    table1 = ["| recall at | method | " + " | ".join(f"{int(x):,} kpts" for x in at) + " |"]
+    table1.append("|---" * (len(at) + 2) + "|")
+    for key in keys:
+        by_method = evaluate.interpolate_recall(sparse, at, key)
+        for method in methods:
+            vals = by_method.get(method, np.full(len(at), np.nan))
+            table1.append(f"| {key} | {method} | " + " | ".join(f"{v:.3f}" for v in vals) + " |")
+    return lines, table1, at
+
+
+def class_mix(out, world, slice_name, budgets, methods, seed):
+    """Markdown: share of each (hidden) class among the selected points — analysis only, it reads
+    the world's truth file, which no method does."""
+    from dglmapsparse import synth
+
+    truth = world / slice_name / "truth" / "world.npz"
+    if not truth.is_file():
+        return []
+    with np.load(truth) as z:
+        cls = z["cls"][z["map_point_world_id"]]
+
+    def share(ids):
+        return np.bincount(cls[ids], minlength=len(synth.CLASSES)) / max(len(ids), 1)
+
+    lines = ["| points of | " + " | ".join(synth.CLASSES) + " |", "|---" * (len(synth.CLASSES) + 1) + "|"]
+    lines.append("| the map | " + " | ".join(f"{v:.2f}" for v in share(np.arange(len(cls)))) + " |")
+    for budget in budgets:
+        for method in methods:
+            sel = out / "selections" / slice_name / f"{method}-{budget}-s{seed}.json"
+            if sel.is_file():
+                row = share(np.array(sparsify.read_selection(sel).points, dtype=np.int64))
+                lines.append(f"| {method} {budget} | " + " | ".join(f"{v:.2f}" for v in row) + " |")
+    return lines
+
+
+def summarize(timings):
+    """Stage times with the per-selection ones summed: {stage: s}."""
+    out = {}
+    for name, seconds in timings.items():
+        words = name.split()
+        if words[0] in ("select", "sparsify+evaluate"):
+            n = sum(1 for k in timings if k.split()[:2] == words[:2])
+            name = f"{words[0]} {words[1]} ({n} selections)"
+        out[name] = out.get(name, 0.0) + seconds
+    return out
+
+
+def run(out, world, slices, methods, budgets, seeds, conf=None, timings=None):
+    """The whole study on ``world``'s slices: the first one is validation, the others test."""
+    conf = conf or kcover.KCoverConfig()
+    timings = {} if timings is None else timings
+    for k, name in enumerate(slices):
+        held_out = "val" if k == 0 and len(slices) > 1 else "test"
+        gdir = prepare_slice(out, world / name, name, held_out, timings)
+        if held_out == "test":
+            evaluate_slice(out, world / name, name, gdir, methods, budgets, seeds, conf, timings)
+    shutil.rmtree(out / "tmp", ignore_errors=True)
+    records = collect(out)
+    plot(records, out / "recall_vs_kpts.png")
+    return records, timings

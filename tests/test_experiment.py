@@ -1,0 +1,52 @@
+"""The end-to-end study (experiments/run_experiment.py --quick): results.json, report, reruns."""
+
+import json
+import subprocess
+import sys
+
+from conftest import ROOT
+
+RECALL_KEYS = {"0.25m_2deg", "0.5m_5deg", "5m_10deg"}
+
+
+def run(out, *args):
+    cmd = [sys.executable, str(ROOT / "experiments" / "run_experiment.py"), "--quick", "--out", str(out), *args]
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=900)
+
+
+def test_quick_study_writes_results_plot_and_table(tmp_path):
+    out = tmp_path / "run"
+    first = run(out, "--seeds", "0,1", "--budgets", "100,300")
+    assert first.returncode == 0, first.stderr[-3000:]
+    records = json.loads((out / "results.json").read_text())
+    keys = {(r["method"], r["slice"], r["seed"], r["budget"]) for r in records}
+    expected = {("random", "slice0", s, b) for s in (0, 1) for b in (100, 300)}
+    expected |= {(m, "slice0", 0, b) for m in ("ilp-map", "ilp-query") for b in (100, 300)}
+    assert keys - {k for k in keys if k[0] == "full"} == expected
+    for r in records:
+        assert set(r["recall"]) == RECALL_KEYS and r["n_kpts"] > 0 and r["n_points"] <= 1061
+        if r["method"] != "full":
+            assert r["n_points"] == r["budget"]
+    full = next(r for r in records if r["method"] == "full")
+    assert full["recall"]["5m_10deg"] >= 0.8
+    # the ILP guarantees coverage that random does not: at 100 points it localizes more queries
+    rec = {(r["method"], r["seed"], r["budget"]): r for r in records}
+    assert rec["ilp-map", 0, 100]["n_localized"] >= rec["random", 0, 100]["n_localized"]
+    report = (out / "report.md").read_text()
+    assert "| ilp-query | 100 |" in report and "recall_vs_kpts.png" in report
+    assert (out / "recall_vs_kpts.png").stat().st_size > 10000
+    assert (out / "graphs" / "slice0" / "labels_train.npz").is_file()
+
+    # a rerun redoes nothing; asking for one more budget runs only that budget's selections
+    again = run(out, "--seeds", "0,1", "--budgets", "100,300,200")
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert "[localize slice0 train queries (cam0) on the full map] reusing" in again.stdout
+    ran = [line for line in again.stdout.splitlines() if line.startswith("[select") and line.endswith("...")]
+    assert len(ran) == 4 and all("-200-" in line for line in ran), ran
+    assert len(json.loads((out / "results.json").read_text())) == len(records) + 4
+
+
+def test_bad_study_options(tmp_path):
+    result = run(tmp_path / "x", "--methods", "random,gnn")
+    assert result.returncode == 2 and "unknown method(s) ['gnn']" in result.stderr
+    assert not (tmp_path / "x").exists()
