@@ -15,7 +15,9 @@ MIP solvers keep their best incumbent and report their own bound and gap.
 """
 
 import logging
+import os
 import re
+import sys
 import tempfile
 import time
 from dataclasses import dataclass, field
@@ -138,9 +140,6 @@ def _stacked(a, n_desired, conf):
 
 def _quiet_highs():
     """A ``highspy.Highs``, without the banner its constructor prints to stdout (which is ours)."""
-    import os
-    import sys
-
     import highspy
 
     sys.stdout.flush()

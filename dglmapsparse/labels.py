@@ -13,12 +13,11 @@ import numpy as np
 
 from .graph import load_graph
 from .io_utils import InputError, atomic_file
+from .kcover import KCoverConfig
 from .select_points import add_kcover_arguments, kcover_config, query_visibility, solve_kcover
 
 
 def main(graph_dir, queries="train", n_desired=500, conf=None):
-    from .kcover import KCoverConfig
-
     conf = conf or KCoverConfig()
     g, meta = load_graph(graph_dir)
     if queries not in meta["queries"]:

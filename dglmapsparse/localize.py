@@ -17,8 +17,10 @@ point ids) and the query features — what ``graph --queries`` reads for labels 
 """
 
 import argparse
+import json
 import logging
 import os
+import shutil
 import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -29,7 +31,12 @@ from typing import Dict, Optional
 import kapture
 import kapture.io.csv as kcsv
 import numpy as np
-from kapture.io.features import get_descriptors_fullpath, get_keypoints_fullpath
+from kapture.io.features import (
+    get_descriptors_fullpath,
+    get_keypoints_fullpath,
+    image_descriptors_from_file,
+    image_keypoints_from_file,
+)
 
 from .io_utils import InputError, atomic_dir, run_tool, script_path
 from .kapture_io import feature_files, feature_types, image_set, read_kapture, read_observations, write_kapture
@@ -100,8 +107,6 @@ def read_map(map_dir) -> MapIndex:
 def _read_map_features(m: MapIndex, images):
     """Every keypoint the map holds for ``images`` (not only observing ones, as kapture matches
     them all), with the point each observes (-1: none)."""
-    from kapture.io.features import image_descriptors_from_file
-
     kconf = m.kd.keypoints[m.feature_types[0]]
     dconf = m.kd.descriptors[m.feature_types[1]]
     bounds = np.searchsorted(m.obs_image, np.arange(len(m.names) + 1))
@@ -178,8 +183,6 @@ def read_queries(query_dir, map_feature_types, keypoints=None, descriptors=None,
 def _read_query_features(q: Queries):
     kconf = kcsv.keypoints_config_from_file(str(q.keypoints_dir / "keypoints.txt"))
     dconf = kcsv.descriptors_config_from_file(str(q.descriptors_dir / "descriptors.txt"))
-    from kapture.io.features import image_descriptors_from_file, image_keypoints_from_file
-
     xy, desc = [], []
     for name in q.names:
         kp_file = feature_files(kapture.Keypoints, q.keypoints_dir, name)
@@ -368,8 +371,6 @@ def localize_kapture(map_dir, q: Queries, pairs, work, conf: LocalizeConfig, map
     estimated = kcsv.trajectories_from_file(str(localized / "sensors" / "trajectories.txt"))
     records = {r[2]: (r[0], r[1]) for r in kapture.flatten(q.kd.records_camera)}
     poses, n_matches, n_inliers = {}, {}, {}
-    import json
-
     for name in q.names:
         n_matches[name] = n_inliers[name] = 0
         if records[name] in estimated:
@@ -432,8 +433,6 @@ def main(
         loc, _, q = localize(
             map_dir, query_dir, pairs_file, localizer, keypoints, descriptors, conf, tmp / "work", sensors
         )
-        import shutil
-
         shutil.rmtree(tmp / "work", ignore_errors=True)
         write_localized(tmp, loc, q)
     print(f"{out}: {len(loc.poses)}/{len(loc.names)} queries localized ({localizer}, {loc.seconds:.1f} s)")
