@@ -3,7 +3,8 @@
 Retrieval uses kapture-localization's own pairing code (L2-normalised global features, cosine
 similarity, top-k map images per query), the code behind ``kapture_compute_image_pairs.py``; the
 global features may live in an orphan folder (``TYPE/global_features``, as in the
-kapture-localization tutorial) covering map and query images.
+kapture-localization tutorial) covering map and query images, or inside each kapture
+(``reconstruction/global_features/TYPE``, as the synthetic benchmark writes them).
 """
 
 import argparse
@@ -49,25 +50,50 @@ def _image_names(kapture_dir):
     return sorted(name for _, _, name in kapture.flatten(kd.records_camera))
 
 
-def main(map_dir, query_dir, global_features, out, topk=5):
-    from kapture_localization.image_retrieval.pairing import get_image_pairs, get_similarity, stack_global_features
+def own_global_features(kapture_dir):
+    """The folder of a kapture's own global features (``reconstruction/global_features/TYPE``)."""
+    root = Path(kapture_dir) / "reconstruction" / "global_features"
+    types = sorted(p.name for p in root.iterdir() if p.is_dir()) if root.is_dir() else []
+    if len(types) != 1:
+        raise InputError(root, f"expected one global features type, found {types or 'none'}: pass --global-features")
+    return root / types[0]
 
-    gf = Path(global_features)
-    config_file = gf / "global_features.txt"
+
+def _stack(folder, gf):
+    from kapture_localization.image_retrieval.pairing import stack_global_features
+
+    config_file = Path(gf) / "global_features.txt"
     if not config_file.is_file():
         raise InputError(gf, "not a global features folder (no global_features.txt)")
     config = kcsv.global_features_config_from_file(str(config_file))
-    stacked = []
-    for folder in (query_dir, map_dir):
-        names = _image_names(folder)
-        files = [(n, str(feature_files(kapture.GlobalFeatures, gf, n))) for n in names]
-        missing = [f for _, f in files if not Path(f).is_file()]
-        if missing:
-            raise InputError(missing[0], f"missing: no global feature for an image of {folder}")
-        stacked.append(stack_global_features(config, files))
-    image_pairs = get_image_pairs(get_similarity(*stacked), topk)
-    with atomic_file(out) as tmp, open(tmp, "w") as f:
-        kcsv.table_to_file(f, image_pairs, header="# query_image, map_image, score")
+    files = [(n, str(feature_files(kapture.GlobalFeatures, gf, n))) for n in _image_names(folder)]
+    missing = [f for _, f in files if not Path(f).is_file()]
+    if missing:
+        raise InputError(missing[0], f"missing: no global feature for an image of {folder}")
+    return stack_global_features(config, files)
+
+
+def retrieve(query_dir, map_dir, topk, query_features=None, map_features=None):
+    """[(query, map image, score)]: the ``topk`` most similar map images of every query image
+    (an image is never paired with itself, so ``query_dir`` may be ``map_dir``). Global features
+    default to each kapture's own."""
+    from kapture_localization.image_retrieval.pairing import get_image_pairs, get_similarity
+
+    queries = _stack(query_dir, query_features or own_global_features(query_dir))
+    maps = _stack(map_dir, map_features or own_global_features(map_dir))
+    return get_image_pairs(get_similarity(queries, maps), topk)
+
+
+def write_table(path, rows):
+    """A kapture pairs file of (query image, map image, score) rows, written atomically."""
+    with atomic_file(path) as tmp, open(tmp, "w") as f:
+        kcsv.table_to_file(f, rows, header="# query_image, map_image, score")
+    return Path(path)
+
+
+def main(map_dir, query_dir, global_features, out, topk=5):
+    image_pairs = retrieve(query_dir, map_dir, topk, global_features, global_features)
+    write_table(out, image_pairs)
     print(f"{out}: {len(image_pairs)} pairs (top {topk} per query)")
     return Path(out)
 
@@ -75,7 +101,9 @@ def main(map_dir, query_dir, global_features, out, topk=5):
 def add_arguments(parser: argparse.ArgumentParser):
     parser.add_argument("--map", required=True, help="map kapture")
     parser.add_argument("--query", required=True, help="query kapture")
-    parser.add_argument("--global-features", required=True, help="global features folder for map and query images")
+    parser.add_argument(
+        "--global-features", help="global features folder for map and query images (default: each kapture's own)"
+    )
     parser.add_argument("--out", required=True, help="output pairs file")
     parser.add_argument("--topk", type=int, default=5, help="map images per query")
 
