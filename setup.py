@@ -27,6 +27,7 @@ setup(
         "pycolmap==3.10.0",
         "PuLP>=3",
         "highspy",
+        "scikit-learn",  # probes and metrics (the user listed it)
         "tqdm",
         "pyyaml",
     ],

@@ -48,3 +48,8 @@ def feature_array(folder, kind, image_name):
 
 def images(kapture_dir):
     return sorted(r[2] for r in rows(Path(kapture_dir) / "sensors" / "records_camera.txt"))
+
+
+def pairs(path):
+    """[(image, image, score)] of a kapture pairs file, in file order."""
+    return [(r[0], r[1], float(r[2])) for r in rows(path)]

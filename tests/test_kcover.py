@@ -8,6 +8,7 @@ import pytest
 import scipy.sparse as sp
 from conftest import run_cli
 
+from dglmapsparse import graph as G
 from dglmapsparse import kcover, localize, sparsify
 from dglmapsparse.io_utils import InputError
 
@@ -154,8 +155,9 @@ def test_label_writes_labels_into_the_graph_folder(tiny_graph):
 
 def test_bad_select_inputs(tiny_graph, tmp_path):
     args = ["select", "--graph", tiny_graph, "--out", tmp_path / "s.json"]
+    n_points = G.load_graph(tiny_graph)[0].num_nodes("point")
     for extra, problem in [
-        (["--method", "ilp-map", "--n-desired", 10**6], "is not in 1..1061"),
+        (["--method", "ilp-map", "--n-desired", 10**6], f"is not in 1..{n_points} (the map's points)"),
         (["--method", "ilp-map", "--n-desired", 10, "--b", -3], "--b: must be positive"),
         (["--method", "ilp-query", "--n-desired", 10, "--queries", "val"], "no localized query set 'val'"),
     ]:

@@ -1,6 +1,8 @@
 """The synthetic benchmark: deterministic, real kapture, and the paper's mechanism built in."""
 
 import hashlib
+import json
+import re
 from pathlib import Path
 
 import kapture
@@ -72,7 +74,7 @@ def test_the_map_history_misleads(tmp_path):
     observations, but foliage is mostly gone or re-textured in the query seasons."""
     summary = synth.main("tiny", 0, tmp_path / "w", overrides=dict(frame_spacing=2.0))["slice0"]
     obs = summary["mean_map_obs_per_class"]
-    assert obs["foliage"] > 1.4 * obs["facade"] and obs["ground"] > obs["facade"] > obs["car"]
+    assert obs["foliage"] > 1.25 * obs["facade"] and obs["ground"] > obs["facade"] > obs["car"]
     with np.load(tmp_path / "w" / "slice0" / "truth" / "world.npz") as z:
         cls, alive = z["cls"], z["alive"]
     leaf, stable = cls == synth.FOLIAGE, np.isin(cls, [synth.FACADE, synth.POLE])
@@ -98,10 +100,73 @@ def test_the_map_history_misleads(tmp_path):
     )
 
 
+@pytest.fixture(scope="module")
+def one_lane_street(tmp_path_factory):
+    """A 120 m slice whose six map sessions all drove in the -y lane (slice seed 17), with the
+    world's resolution falloff and without it (counts then grow with distance, as in version 1)."""
+    out = {}
+    for name, rd in (("v2", synth.WorldConfig.resolution_depth), ("no falloff", 1e9)):
+        conf = synth.world_config("small", {"street_length": 120.0, "resolution_depth": rd})
+        folder = tmp_path_factory.mktemp("lane") / "slice"
+        synth.generate_slice(folder, conf, 17)
+        with np.load(folder / "truth" / "world.npz") as z:
+            ids = z["map_point_world_id"]
+            out[name] = (z["xyz"][ids], z["cls"][ids], z["map_obs_count"])
+        images = kapture_io.image_set(kapture_io.read_structure(folder / "map"), folder / "map")
+        assert (images.center[:, 1] < 0).all()  # every map session in the -y lane
+    return out
+
+
+def test_observation_counts_do_not_grow_with_distance(one_lane_street):
+    """Version 1's failing seed: the map sessions drove mostly in one lane, so that side's points
+    were nearer, seen in fewer frames, observed less, and ILP(map) (which keeps the most observed
+    points) spent its budget on the other side. With the detector's resolution falloff, a point's
+    observation count no longer depends on how far it is or which lane the map drove in."""
+    ratios = {}
+    for name, (xyz, cls, count) in one_lane_street.items():
+        facade = cls == synth.FACADE
+        far, near = facade & (np.abs(xyz[:, 1]) > 16), facade & (np.abs(xyz[:, 1]) < 16)
+        near_lane = {c: count[(cls == c) & (xyz[:, 1] < 0)].mean() / count[(cls == c) & (xyz[:, 1] > 0)].mean()
+                     for c in (synth.FACADE, synth.POLE, synth.FOLIAGE)}  # fmt: skip
+        ratios[name] = count[far].mean() / count[near].mean(), near_lane
+    far_near, near_lane = ratios["v2"]
+    assert abs(far_near - 1) < 0.08 and min(near_lane.values()) > 0.9, ratios
+    far_near, near_lane = ratios["no falloff"]  # the test would catch the old physics
+    assert far_near > 1.08 and min(near_lane.values()) < 0.8, ratios
+
+
 def test_methods_never_read_the_truth():
-    # the side file's name appears only in its writer and in the plot
-    readers = [p.name for p in (ROOT / "dglmapsparse").glob("*.py") if "world.npz" in p.read_text()]
-    assert sorted(readers) == ["plot_world.py", "synth.py"]
+    # the side file (truth/world.npz) is named only by its writer, the plot and the analysis
+    # scripts of experiments/; the study reports what they find but feeds nothing to a method
+    def readers(folder, pattern):
+        return sorted(
+            p.name for p in (ROOT / folder).glob(pattern) if re.search(r"world\.npz|[\"'/]truth[\"'/]", p.read_text())
+        )
+
+    assert readers("dglmapsparse", "*.py") == ["plot_world.py", "synth.py"]
+    assert readers("experiments", "*") == ["analysis.py", "probe_world.py"]
+    # and no pipeline stage imports them
+    for p in (ROOT / "dglmapsparse").glob("*.py"):
+        if p.name not in ("synth.py", "plot_world.py", "cli.py"):
+            assert not re.search(r"import .*(plot_world|analysis|probe_world)", p.read_text()), p.name
+
+
+def test_selections_do_not_depend_on_the_truth_file(tiny, tmp_path):
+    """The whole method side, run on a copy of the slice without truth/, selects the same points."""
+    import shutil
+
+    from dglmapsparse import select_points
+
+    blind = tmp_path / "blind"
+    shutil.copytree(tiny / "slice0", blind, ignore=shutil.ignore_patterns("truth"))
+    picks = []
+    for slice_dir in (tiny / "slice0", blind):
+        G.main(slice_dir / "map", tmp_path / slice_dir.name / "graph", splits=["cam0=train", "cam1=test"])
+        for method in ("random", "ilp-map"):
+            out = tmp_path / slice_dir.name / f"{method}.json"
+            select_points.main(method, tmp_path / slice_dir.name / "graph", 150, out, seed=3)
+            picks.append(json.loads(out.read_text())["points"])
+    assert picks[:2] == picks[2:] and picks[0] != picks[1]
 
 
 def test_plot_world_command(tiny, tmp_path):
@@ -159,3 +224,135 @@ def test_kapture_localization_localizes_the_queries_on_the_full_map(tiny, tmp_pa
     stats = (tmp_path / "eval" / "stats.txt").read_text()
     recall = float(re.search(r"\(5\.0m, 10\.0 deg\): ([\d.]+)%", stats).group(1)) / 100
     assert recall >= 0.8, stats
+
+
+def write_config(path, values):
+    path.write_text(json.dumps(values))
+    return path
+
+
+def test_config_overrides_fields_nested_ones_included(tmp_path):
+    conf = synth.world_config(
+        "tiny", config=write_config(tmp_path / "c.json", {"street_length": 30, "pole_spacing": 9.5})
+    )
+    assert conf.street_length == 30.0 and isinstance(conf.street_length, float) and conf.pole_spacing == 9.5
+    assert conf.frame_spacing == synth.PRESETS["tiny"].world.frame_spacing  # the preset's, not the class default
+    nested = {"detect": {"foliage": 0.8}, "appearance": {"strength": 0.3}, "seasons": {"winter": {"leaves": 0.0}}}
+    conf = synth.world_config("small", config=write_config(tmp_path / "n.json", nested))
+    default = synth.PRESETS["small"].world
+    assert conf.detect == {**default.detect, "foliage": 0.8}
+    assert conf.appearance.strength == 0.3 and conf.appearance.preferred == default.appearance.preferred
+    assert conf.seasons["winter"].leaves == 0.0 and conf.seasons["winter"].texture == default.seasons["winter"].texture
+    assert conf.seasons["summer"] == default.seasons["summer"]
+    # a new season must be given in full, then it can be used
+    snow = {"seasons": {"blizzard": {"leaves": 0.0, "texture": 2, "crown_opacity": 0.0, "ground": 0.1}}}
+    conf = synth.world_config("tiny", {**snow, "query_seasons": ["blizzard"] * 6})
+    assert conf.seasons["blizzard"].ground == 0.1
+
+
+@pytest.mark.parametrize(
+    "values, message",
+    [
+        ({"street_lenght": 30}, "street_lenght: unknown key; known: street_length,"),
+        ({"appearance": {"strenght": 0.3}}, "appearance.strenght: unknown key; known: words, strength,"),
+        ({"detect": {"tree": 0.3}}, "detect.tree: unknown key; known: facade, pole, foliage, ground, car"),
+        ({"street_length": "long"}, 'street_length: expected a number, got "long"'),
+        ({"appearance": {"words": 16.5}}, "appearance.words: expected an integer, got 16.5"),
+        ({"facade_setback": [12]}, "facade_setback: expected a list of 2 values, got [12]"),
+        ({"map_seasons": ["summer", 3]}, "map_seasons[1]: expected a string, got 3"),
+        ({"retrieval": {"pairs": "oracle"}}, "retrieval.pairs: 'oracle', expected 'retrieval' or 'poses'"),
+        ({"query_seasons": ["monsoon"]}, "season 'monsoon' is not defined"),
+        ({"seasons": {"monsoon": {"leaves": 1.0}}}, "seasons.monsoon: a new entry needs every field"),
+        ({"seasons": {"m": {"leaves": 1, "texture": 1, "crown_opacity": 0, "ground": 1, "wind": 2}}}, "seasons.m.wind"),
+        ("not an object", "holds one JSON object"),
+    ],
+)
+def test_bad_config_is_one_line_naming_file_and_key(tmp_path, values, message):
+    config = write_config(tmp_path / "bad.json", values)
+    result = run_cli("synth", "--preset", "tiny", "--config", config, "--out", tmp_path / "w")
+    assert result.returncode == 2, result.stderr
+    assert result.stderr.count("\n") == 1 and str(config) in result.stderr and message in result.stderr, result.stderr
+    assert not (tmp_path / "w").exists()
+
+
+def test_same_config_same_seed_byte_identical_and_world_json_is_the_full_config(tmp_path):
+    config = write_config(tmp_path / "c.json", {"appearance": {"strength": 0.4}, "detect": {"car": 0.5}})
+    for name in ("a", "b"):
+        result = run_cli("synth", "--preset", "tiny", "--seed", "3", "--config", config, "--out", tmp_path / name)
+        assert result.returncode == 0, result.stderr
+    assert digest(tmp_path / "a") == digest(tmp_path / "b")
+    info = json.loads((tmp_path / "a" / "world.json").read_text())
+    assert info["version"] == synth.WORLD_VERSION and info["seed"] == 3
+    assert info["config"]["appearance"]["strength"] == 0.4 and info["config"]["detect"]["car"] == 0.5
+    # the recorded config alone regenerates the world: it is complete
+    synth.main("tiny", 3, tmp_path / "again", config=write_config(tmp_path / "full.json", info["config"]))
+    assert digest(tmp_path / "again") == digest(tmp_path / "a")
+    synth.main("tiny", 3, tmp_path / "default")
+    assert digest(tmp_path / "default") != digest(tmp_path / "a")
+
+
+# The default worlds are frozen: the GNN is trained and compared on them. Changing a preset's
+# parameters needs a WORLD_VERSION bump (and the README's numbers measured again).
+FROZEN = {
+    "version": 2,
+    "small": "ad8e998522558ee5e64dded27278b993130de5d60ceb67b3f5de5d6ec2d68949",
+    "tiny": "00ec81ab06eea5d908cb48e3b5ffb09b9b9bba0ec2983c75107a43972852b9cd",
+}
+
+
+def test_default_worlds_are_frozen_at_this_version():
+    from dataclasses import asdict
+
+    assert synth.WORLD_VERSION == FROZEN["version"], "update FROZEN with the new version's digests"
+    for preset in ("small", "tiny"):
+        conf = json.dumps(asdict(synth.PRESETS[preset].world), sort_keys=True)
+        assert hashlib.sha256(conf.encode()).hexdigest() == FROZEN[preset], preset
+
+
+def test_pairs_are_kapture_localization_retrieval_on_the_global_features(tiny, tmp_path):
+    slice0 = tiny / "slice0"
+    gf = slice0 / "map" / "reconstruction" / "global_features" / synth.GLOBAL_TYPE
+    assert kcsv.global_features_config_from_file(str(gf / "global_features.txt")).dsize == 256
+    for pairs_file, query, topk in (("pairs_query_map.txt", "query", 10), ("pairs_map.txt", "map", 5)):
+        out = tmp_path / pairs_file
+        result = run_cli("pairs", "--map", slice0 / "map", "--query", slice0 / query, "--topk", topk, "--out", out)
+        assert result.returncode == 0, result.stderr
+        assert out.read_text() == (slice0 / pairs_file).read_text()
+        assert all(q != m for q, m, _ in kt.pairs(out))  # an image is never its own pair
+
+
+def test_retrieval_can_fail_and_pose_pairs_remain_an_option(tmp_path):
+    """Retrieval is not an oracle: with strong aliasing and noise some queries get no map image
+    within 5 m; the pose-based pairs (the old behaviour) always do. The world's summary reports
+    the same success rate as the analysis script computes from the files."""
+    import sys
+
+    sys.path.insert(0, str(ROOT / "experiments"))
+    from probe_world import retrieval_success
+
+    hard = {"street_length": 100.0, "retrieval": {"aliasing": 0.95, "noise": 1.0}}
+    summary = synth.main("tiny", 0, tmp_path / "hard", overrides=hard)["slice0"]
+    success, n = retrieval_success(tmp_path / "hard" / "slice0")
+    assert n == 150 and success == summary["retrieval_success"]["cam1"] and success < 0.9
+    poses = {"street_length": 100.0, "retrieval": {"pairs": "poses"}}
+    summary = synth.main("tiny", 0, tmp_path / "poses", overrides=poses)["slice0"]
+    assert summary["retrieval_success"] == {"cam0": 1.0, "cam1": 1.0}
+
+
+# ... and so is what the generator makes of them (a few files of tiny, seed 0)
+FROZEN_TINY_FILES = {
+    "map/reconstruction/points3d.txt": "a705915d4f3ee54c811b5973915e798c41031e36b067f7b4c31036848bcd5597",
+    "pairs_query_map.txt": "d3ba07a097622ff4dcdd0bb16eaae86630c5950a64b6b751b04a262bb44ef4c6",
+    "map/reconstruction/descriptors/r2d2/session_00/cam1/000003.png.desc": (
+        "377e614d0c95d2571396617111b2b47ee1acfafd9ce101a024bffdbb1070806f"
+    ),
+    "query/reconstruction/global_features/place_season/session_07/cam0/000002.png.gfeat": (
+        "53b5b4168a6f0781716751311bc60d1b51fc99a79a2347920949b1c589e7b2d2"
+    ),
+}
+
+
+def test_default_world_output_is_frozen_at_this_version(tiny):
+    assert synth.WORLD_VERSION == FROZEN["version"], "update FROZEN_TINY_FILES with the new version's digests"
+    found = {name: digest(tiny)[f"slice0/{name}"] for name in FROZEN_TINY_FILES}
+    assert found == FROZEN_TINY_FILES
