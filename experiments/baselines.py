@@ -147,6 +147,19 @@ def _first(records, method):
     return min((r["slice"], r["seed"]) for r in records if r["method"] == method)
 
 
+def table_sizes(records, n=4, upper_from=None):
+    """Table 1 style map sizes: ``n`` round #kpts spread geometrically over the range that every
+    (method, slice, seed) curve covers, so each curve is interpolated, never extrapolated.
+    ``upper_from`` takes the range's upper end from that method's curves only (for runs whose
+    other curves stop early on purpose)."""
+    curves = _curves([r for r in records if r["method"] != "full" and r["recall"]])
+    lo = max(min(r["n_kpts"] for r in rs) for rs in curves.values())
+    hi = min(max(r["n_kpts"] for r in rs) for key, rs in curves.items() if upper_from in (None, key[0]))
+    lo, hi = np.ceil(lo / 100) * 100, np.floor(hi / 100) * 100  # round numbers inside the range
+    at = np.unique(np.round(np.geomspace(lo, hi, n), -2)) if hi > lo else np.array([])
+    return np.clip(at, lo, hi)
+
+
 def tables(records, budgets, methods):
     """Markdown: recall per method and budget (weighted over test slices), and at fixed #kpts."""
     keys = list(evaluate.THRESHOLDS)
@@ -169,13 +182,8 @@ def tables(records, budgets, methods):
         rec = [np.average([r["recall"][k] for r in full], weights=w) for k in keys]
         kpts = np.mean([r["n_kpts"] for r in full])
         lines.append(f"| full map | all | {kpts:,.0f} | " + " | ".join(f"{v:.3f}" for v in rec) + f" | {len(full)} |")
-    # Table 1 style: each curve interpolated at fixed #kpts inside every curve's measured range
     sparse = [r for r in records if r["method"] != "full" and r["recall"]]
-    curves = _curves(sparse).values()
-    lo, hi = max(min(r["n_kpts"] for r in rs) for rs in curves), min(max(r["n_kpts"] for r in rs) for rs in curves)
-    lo, hi = np.ceil(lo / 100) * 100, np.floor(hi / 100) * 100  # round numbers inside the range
-    at = np.unique(np.round(np.geomspace(lo, hi, 4), -2)) if hi > lo else np.array([])
-    at = np.clip(at, lo, hi)
+    at = table_sizes(sparse)
     table1 = ["| recall at | method | " + " | ".join(f"{int(x):,} kpts" for x in at) + " |"]
     table1.append("|---" * (len(at) + 2) + "|")
     for key in keys:
@@ -184,31 +192,6 @@ def tables(records, budgets, methods):
             vals = by_method.get(method, np.full(len(at), np.nan))
             table1.append(f"| {key} | {method} | " + " | ".join(f"{v:.3f}" for v in vals) + " |")
     return lines, table1, at
-
-
-def class_mix(out, world, slice_name, budgets, methods, seed):
-    """Markdown: share of each (hidden) class among the selected points — analysis only, it reads
-    the world's truth file, which no method does."""
-    from dglmapsparse import synth
-
-    truth = world / slice_name / "truth" / "world.npz"
-    if not truth.is_file():
-        return []
-    with np.load(truth) as z:
-        cls = z["cls"][z["map_point_world_id"]]
-
-    def share(ids):
-        return np.bincount(cls[ids], minlength=len(synth.CLASSES)) / max(len(ids), 1)
-
-    lines = ["| points of | " + " | ".join(synth.CLASSES) + " |", "|---" * (len(synth.CLASSES) + 1) + "|"]
-    lines.append("| the map | " + " | ".join(f"{v:.2f}" for v in share(np.arange(len(cls)))) + " |")
-    for budget in budgets:
-        for method in methods:
-            sel = out / "selections" / slice_name / f"{method}-{budget}-s{seed}.json"
-            if sel.is_file():
-                row = share(np.array(sparsify.read_selection(sel).points, dtype=np.int64))
-                lines.append(f"| {method} {budget} | " + " | ".join(f"{v:.2f}" for v in row) + " |")
-    return lines
 
 
 def summarize(timings):

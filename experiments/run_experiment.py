@@ -1,7 +1,8 @@
 """Experiment driver: chains the pipeline stages and writes a report into a run folder.
 
-    run_experiment.sh [synthetic] [--preset small] [--world-seed 0] [--seeds 0,1,2]
-                      [--methods random,ilp-map,ilp-query] [--budgets N,N,...] [--out DIR] [--quick]
+    run_experiment.sh [synthetic] [--preset small] [--world-seed 0] [--world-config FILE.json]
+                      [--seeds 0,1,2] [--methods random,ilp-map,ilp-query] [--budgets N,N,...]
+                      [--out DIR] [--quick]
     run_experiment.sh samples      the bundled kapture samples through the real pipelines
     run_experiment.sh slice4       Extended CMU Seasons slice 4 (not implemented yet)
 
@@ -20,11 +21,14 @@ import sys
 import time
 from pathlib import Path
 
+import analysis
 import baselines
 import numpy as np
+import probe_world
 from baselines import stage
 
 from dglmapsparse import graph, localize_reference, plot_world, sampler, synth, triangulate
+from dglmapsparse.io_utils import InputError
 
 ROOT = Path(__file__).resolve().parents[1]
 SAMPLES = Path(os.environ.get("DGLMAPSPARSE_SAMPLES", ROOT.parent / "shared" / "data" / "kapture-samples"))
@@ -117,12 +121,18 @@ def samples_run(out: Path):
     print(f"report: {out / 'report.md'}")
 
 
-def synthetic_run(out: Path, preset: str, world_seed: int, methods, budgets, seeds):
+def synthetic_run(out: Path, preset: str, world_seed: int, methods, budgets, seeds, world_config=None):
     t_start = time.perf_counter()
     timings = {}
     world = out / "world"
-    stage(f"synth --preset {preset} --seed {world_seed}", world, lambda: synth.main(preset, world_seed, world), timings)
+    stage(
+        f"synth --preset {preset} --seed {world_seed}" + (f" --config {world_config}" if world_config else ""),
+        world,
+        lambda: synth.main(preset, world_seed, world, config=world_config),
+        timings,
+    )
     info = json.loads((world / "world.json").read_text())
+    synth.check_same_world(world, preset, world_seed, world_config)
     slices = sorted(info["slices"])
     records, _ = baselines.run(out, world, slices, methods, budgets, seeds, timings=timings)
     report = [f"# dglmapsparse: synthetic benchmark, preset {preset}, world seed {world_seed}", ""]
@@ -147,6 +157,20 @@ def synthetic_run(out: Path, preset: str, world_seed: int, methods, budgets, see
     for name in slices:
         mean = info["slices"][name]["mean_map_obs_per_class"]
         report.append(f"| {name} | " + " | ".join(f"{mean[c]:.1f}" for c in synth.CLASSES) + " |")
+    probe = probe_world.main(world, slices, echo=False)["slices"]
+    report += [
+        "",
+        "What the map's appearance and history say about a point (linear probes for stable vs the rest,"
+        " cross-validated balanced accuracy, from the hidden classes: `experiments/probe_world.py`), and"
+        " how often retrieval finds a map image within 5 m of a test query:",
+        "",
+        "| slice | descriptor | observation count | both | retrieval within 5 m (cam1) |",
+        "|---|---|---|---|---|",
+    ]
+    for name in slices:
+        p = probe[name]
+        cells = [p["descriptor"], p["count"], p["descriptor+count"], p["retrieval_success"]]
+        report.append(f"| {name} | " + " | ".join(f"{v:.3f}" for v in cells) + " |")
     test = sorted({r["slice"] for r in records})
     lines, table1, _ = baselines.tables(records, budgets, methods)
     report += [
@@ -166,7 +190,7 @@ def synthetic_run(out: Path, preset: str, world_seed: int, methods, budgets, see
         "",
     ]
     if test:
-        mix = baselines.class_mix(out, world, test[0], budgets[:2], methods, seeds[0])
+        mix = analysis.class_mix(out, world, test[0], budgets[:2], methods, seeds[0])
         report += [f"What each method keeps on {test[0]} (share of each hidden class; analysis only):", "", *mix, ""]
     figure = out / f"{slices[0]}_from_above.png"
     if not figure.exists():
@@ -207,6 +231,9 @@ def main(argv=None):
     parser.add_argument("--methods", type=method_list, default=list(METHODS))
     parser.add_argument("--budgets", type=int_list, help="points to keep (default: per preset)")
     parser.add_argument("--quick", action="store_true", help="the tiny preset")
+    parser.add_argument(
+        "--world-config", type=Path, help="JSON file of world fields to change (passed to dglmapsparse synth --config)"
+    )
     parser.add_argument("--out", type=Path, help="run folder (default: runs/<dataset>[-<preset>-<seed>])")
     args = parser.parse_args(argv)
     if args.dataset == "slice4":
@@ -217,9 +244,15 @@ def main(argv=None):
         return samples_run(out)
     preset = "tiny" if args.quick else args.preset
     print("run_experiment: not implemented yet, so not run:\n  - " + "\n  - ".join(NOT_YET))
-    out = (args.out or ROOT / "runs" / f"synthetic-{preset}-{args.world_seed}").absolute()
-    out.mkdir(parents=True, exist_ok=True)
-    synthetic_run(out, preset, args.world_seed, args.methods, args.budgets or BUDGETS[preset], args.seeds)
+    tag = f"-{args.world_config.stem}" if args.world_config else ""
+    out = (args.out or ROOT / "runs" / f"synthetic-{preset}-{args.world_seed}{tag}").absolute()
+    try:
+        synth.world_config(preset, config=args.world_config)  # a bad config fails before anything is written
+        out.mkdir(parents=True, exist_ok=True)
+        budgets = args.budgets or BUDGETS[preset]
+        synthetic_run(out, preset, args.world_seed, args.methods, budgets, args.seeds, args.world_config)
+    except InputError as e:
+        sys.exit(f"run_experiment: error: {e}")
 
 
 if __name__ == "__main__":

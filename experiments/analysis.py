@@ -1,0 +1,101 @@
+"""What the selections of a study run keep, and why they localize or not (analysis only).
+
+    python experiments/analysis.py --run runs/synthetic-small-0 [--slices slice1,slice2] [--budgets 125,250]
+
+An analysis script: it reads each slice's ``truth/world.npz`` (the hidden class of every map
+point), which no method may read. Per test slice and selection it reports the class mix of the
+kept points, the share of them that the test camera's map images observe (``on cam1 side``),
+their mean track length and mean depth (distance from the map cameras that observe them), and
+from the evaluation the share of test queries localized and their median 2D-3D matches.
+"""
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+from dglmapsparse import graph, sparsify, synth
+
+
+def map_classes(world, slice_name):
+    """Hidden class of every map point of a slice, or None when the world has no truth file."""
+    truth = Path(world) / slice_name / "truth" / "world.npz"
+    if not truth.is_file():
+        return None
+    with np.load(truth) as z:
+        return z["cls"][z["map_point_world_id"]]
+
+
+def class_mix(out, world, slice_name, budgets, methods, seed):
+    """Markdown: share of each (hidden) class among the selected points."""
+    cls = map_classes(world, slice_name)
+    if cls is None:
+        return []
+
+    def share(ids):
+        return np.bincount(cls[ids], minlength=len(synth.CLASSES)) / max(len(ids), 1)
+
+    lines = ["| points of | " + " | ".join(synth.CLASSES) + " |", "|---" * (len(synth.CLASSES) + 1) + "|"]
+    lines.append("| the map | " + " | ".join(f"{v:.2f}" for v in share(np.arange(len(cls)))) + " |")
+    for budget in budgets:
+        for method in methods:
+            sel = Path(out) / "selections" / slice_name / f"{method}-{budget}-s{seed}.json"
+            if sel.is_file():
+                row = share(np.array(sparsify.read_selection(sel).points, dtype=np.int64))
+                lines.append(f"| {method} {budget} | " + " | ".join(f"{v:.2f}" for v in row) + " |")
+    return lines
+
+
+def point_geometry(graph_dir, sensor="cam1"):
+    """Per map point: #observations, mean depth from its observing cameras, seen by ``sensor``."""
+    g, meta = graph.load_graph(graph_dir)
+    kp, point = (x.numpy() for x in g.edges(etype=graph.VISIBILITY))
+    image = g.nodes["keypoint"].data["image"].numpy()[kp]
+    centre = g.nodes["image"].data["center"].numpy()[image]
+    xyz = g.nodes["point"].data["xyz"].numpy()
+    n = len(xyz)
+    count = np.bincount(point, minlength=n)
+    depth = np.bincount(point, np.linalg.norm(xyz[point] - centre, axis=1), minlength=n) / np.maximum(count, 1)
+    on_side = np.zeros(n, bool)
+    cam = meta["sensor_ids"].index(sensor)
+    on_side[point[g.nodes["image"].data["sensor"].numpy()[image] == cam]] = True
+    return count, depth, on_side
+
+
+def profile(run, slice_name, budgets, methods=("random", "ilp-map", "ilp-query"), seed=0):
+    """Markdown table of what each selection of one slice keeps and how it localizes."""
+    run = Path(run)
+    cls = map_classes(run / "world", slice_name)
+    count, depth, on_side = point_geometry(run / "graphs" / slice_name)
+    head = ["selection", "on cam1 side", "track length", "depth (m)", "stable", "localized", "median matches"]
+    head += ["recall (0.25 m, 2°)", "(5 m, 10°)"]
+    lines = ["| " + " | ".join(head) + " |", "|---" * len(head) + "|"]
+    for budget in budgets:
+        for method in methods:
+            sel = run / "selections" / slice_name / f"{method}-{budget}-s{seed}.json"
+            res = run / "evals" / slice_name / f"{method}-{budget}-s{seed}" / "results.json"
+            if not sel.is_file() or not res.is_file():
+                continue
+            ids = np.array(sparsify.read_selection(sel).points, dtype=np.int64)
+            r = json.loads(res.read_text())
+            stable = np.isin(cls[ids], (synth.FACADE, synth.POLE)).mean() if cls is not None else np.nan
+            row = [f"{method} {budget}", f"{on_side[ids].mean():.2f}", f"{count[ids].mean():.1f}"]
+            row += [f"{depth[ids].mean():.1f}", f"{stable:.2f}", f"{r['n_localized'] / r['n_queries']:.2f}"]
+            row += [f"{np.median([q['n_matches'] for q in r['queries']]):.0f}"]
+            row += [f"{r['recall']['0.25m_2deg']:.3f}", f"{r['recall']['5m_10deg']:.3f}"]
+            lines.append("| " + " | ".join(row) + " |")
+    return lines
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--run", required=True, type=Path, help="a run folder of experiments/run_experiment.py")
+    parser.add_argument("--slices", help="comma-separated test slices (default: all evaluated)")
+    parser.add_argument("--budgets", default="125,250", help="comma-separated point budgets")
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args()
+    slices = args.slices.split(",") if args.slices else sorted(p.name for p in (args.run / "evals").iterdir())
+    for name in slices:
+        print(f"\n## {args.run.name} {name}\n")
+        print("\n".join(profile(args.run, name, [int(b) for b in args.budgets.split(",")], seed=args.seed)))
