@@ -12,6 +12,7 @@ from pathlib import Path
 
 import kapture
 import kapture.io.csv as kcsv
+import numpy as np
 
 from .io_utils import InputError, atomic_file
 from .kapture_io import feature_files, read_structure
@@ -36,6 +37,15 @@ def read_pairs(path, query_names, map_names):
     if not pairs:
         raise InputError(path, "no pair joins a query image to a map image")
     return pairs
+
+
+def has_near_pair(path, query_centre, map_centre, radius):
+    """{query: whether one of its paired map images lies within ``radius`` m of it}, for every
+    query of ``query_centre`` ({name: centre}); retrieval's success, for analysis and reports."""
+    found = read_pairs(path, query_centre, map_centre)
+    return {
+        q: any(np.linalg.norm(map_centre[m] - c) <= radius for m in found.get(q, [])) for q, c in query_centre.items()
+    }
 
 
 def write_pairs(path, pairs, scores=None):

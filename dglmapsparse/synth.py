@@ -507,14 +507,6 @@ def _pairs(names_a, centres_a, cams_a, names_b, centres_b, cams_b, k, exclude_se
     return "# kapture format: 1.1\n# query_image, map_image, score\n" + "\n".join(lines) + "\n"
 
 
-def _pairs_within(path, query_centre, map_centre, radius):
-    """{query: whether one of its paired map images lies within ``radius`` m of it}."""
-    found = pairs.read_pairs(path, query_centre, map_centre)
-    return {
-        q: any(np.linalg.norm(map_centre[m] - c) <= radius for m in found.get(q, [])) for q, c in query_centre.items()
-    }
-
-
 def _global_config(conf, names):
     import kapture
 
@@ -665,7 +657,7 @@ def generate_slice(out, conf: WorldConfig, seed: int):
     else:  # kapture-localization's retrieval on the global features just written
         pairs.write_table(out / "pairs_query_map.txt", pairs.retrieve(query_dir, map_dir, look.query_topk))
         pairs.write_table(out / "pairs_map.txt", pairs.retrieve(map_dir, map_dir, look.map_topk))
-    near = _pairs_within(out / "pairs_query_map.txt", dict(zip(qn, qc)), dict(zip(mn, mc)), 5.0)
+    near = pairs.has_near_pair(out / "pairs_query_map.txt", dict(zip(qn, qc)), dict(zip(mn, mc)), 5.0)
 
     truth = out / "truth"
     truth.mkdir()

@@ -25,7 +25,7 @@ import numpy as np
 
 from dglmapsparse import kapture_io, synth
 from dglmapsparse.io_utils import InputError
-from dglmapsparse.pairs import read_pairs
+from dglmapsparse.pairs import has_near_pair
 
 STABLE = (synth.FACADE, synth.POLE)
 FEATURES = ("descriptor", "count", "descriptor+count")
@@ -59,15 +59,14 @@ def retrieval_success(slice_dir, radius=5.0, sensor="cam1"):
     """Share of ``sensor`` queries whose paired map images include one within ``radius`` m."""
     queries = kapture_io.image_set(kapture_io.read_structure(slice_dir / "query"), slice_dir / "query")
     maps = kapture_io.image_set(kapture_io.read_structure(slice_dir / "map"), slice_dir / "map")
-    pairs = read_pairs(slice_dir / "pairs_query_map.txt", queries.names, maps.names)
-    centre = dict(zip(maps.names, maps.center))
+    near = has_near_pair(
+        slice_dir / "pairs_query_map.txt",
+        dict(zip(queries.names, queries.center)),
+        dict(zip(maps.names, maps.center)),
+        radius,
+    )
     cam = queries.sensor_ids.index(sensor)
-    hits = []
-    for name, c, s in zip(queries.names, queries.center, queries.sensor):
-        if s != cam:
-            continue
-        near = [np.linalg.norm(centre[m] - c) <= radius for m in pairs.get(name, [])]
-        hits.append(any(near))
+    hits = [near[name] for name, s in zip(queries.names, queries.sensor) if s == cam]
     return float(np.mean(hits)), len(hits)
 
 
