@@ -723,9 +723,9 @@ def check_same_world(world_dir, preset, seed, config=None):
     info_file = Path(world_dir) / "world.json"
     info = json.loads(info_file.read_text())
     asked = dict(version=WORLD_VERSION, preset=preset, seed=seed, config=asdict(world_config(preset, config=config)))
-    found = {k: info.get(k) for k in asked}
-    if json.loads(json.dumps(asked)) != found:
-        differ = [k for k in asked if json.loads(json.dumps(asked[k])) != found[k]]
+    asked = json.loads(json.dumps(asked))  # as world.json holds it: tuples become lists
+    differ = [k for k in asked if asked[k] != info.get(k)]
+    if differ:
         raise InputError(
             info_file, f"this world differs from the one asked for ({', '.join(differ)}): use another --out"
         )

@@ -38,11 +38,12 @@ def point_features(map_dir):
     count = np.bincount(kmap.obs.point, minlength=n).astype(np.float64)
     mean = np.zeros((n, kmap.obs.desc.shape[1]))
     np.add.at(mean, kmap.obs.point, kmap.obs.desc)
-    return mean / np.maximum(count, 1)[:, None], np.log(count)[:, None], kmap
+    return mean / np.maximum(count, 1)[:, None], np.log(count)[:, None]
 
 
 def balanced_accuracy(x, y, seed=0):
     from sklearn.linear_model import LogisticRegression
+    from sklearn.metrics import balanced_accuracy_score
     from sklearn.model_selection import StratifiedKFold, cross_val_predict
     from sklearn.pipeline import make_pipeline
     from sklearn.preprocessing import StandardScaler
@@ -50,8 +51,6 @@ def balanced_accuracy(x, y, seed=0):
     probe = make_pipeline(StandardScaler(), LogisticRegression(class_weight="balanced", max_iter=2000))
     folds = StratifiedKFold(5, shuffle=True, random_state=seed)
     predicted = cross_val_predict(probe, x, y, cv=folds)
-    from sklearn.metrics import balanced_accuracy_score
-
     return float(balanced_accuracy_score(y, predicted))
 
 
@@ -74,7 +73,7 @@ def probe_slice(slice_dir):
     truth = slice_dir / "truth" / "world.npz"
     if not truth.is_file():
         raise InputError(slice_dir, "not a synthetic slice (no truth/world.npz)")
-    desc, log_count, _ = point_features(slice_dir / "map")
+    desc, log_count = point_features(slice_dir / "map")
     with np.load(truth) as z:
         cls = z["cls"][z["map_point_world_id"]]
     stable = np.isin(cls, STABLE)
