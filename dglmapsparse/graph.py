@@ -36,8 +36,11 @@ REV_CONTAINING = ("keypoint", "rev_containing", "image")
 SPLITS = ("train", "val", "test")
 UNASSIGNED = -1
 GRAPH_FILE, META_FILE = "graph.bin", "meta.json"
-# 2: no query-derived field on the points, unassigned split -1
-GRAPH_FORMAT = "dglmapsparse-graph/2"
+# DGL's serializer takes 3 s for the paper slice's float16 descriptors that np.save writes in 0.4 s
+DESC_FILE = "keypoint_desc.npy"
+SCORING_FILE = "scoring_inputs.npz"  # model.scoring_inputs, computed once per map
+# 2: no query-derived field on the points, unassigned split -1; 3: descriptors and scoring inputs beside graph.bin
+GRAPH_FORMAT = "dglmapsparse-graph/3"
 
 
 @dataclass
@@ -157,25 +160,59 @@ def build_graph(kmap, queries: Optional[Dict[str, object]] = None, conf: Optiona
 def save_graph(out, g, meta, query_arrays=None):
     import dgl
 
+    from .model import scoring_inputs
+
+    inputs = scoring_inputs(g)
     with atomic_dir(out) as tmp:
-        dgl.save_graphs(str(tmp / GRAPH_FILE), [g])
+        desc = g.nodes["keypoint"].data.pop("desc")
+        try:
+            dgl.save_graphs(str(tmp / GRAPH_FILE), [g])
+        finally:
+            g.nodes["keypoint"].data["desc"] = desc
+        np.save(tmp / DESC_FILE, desc.numpy())
+        np.savez(tmp / SCORING_FILE, **{k: v.numpy() for k, v in inputs.items() if v is not None})
         for name, arrays in (query_arrays or {}).items():
             np.savez(tmp / f"queries_{name}.npz", **arrays)
         (tmp / META_FILE).write_text(json.dumps(meta, indent=1))
 
 
-def load_graph(graph_dir):
-    """(heterograph, metadata) saved by ``save_graph``."""
-    import dgl
-
+def load_meta(graph_dir):
+    """A graph folder's metadata, after checking the folder is one of this format."""
     graph_dir = Path(graph_dir)
-    if not (graph_dir / GRAPH_FILE).is_file() or not (graph_dir / META_FILE).is_file():
-        raise InputError(graph_dir, f"not a graph folder (needs {GRAPH_FILE} and {META_FILE})")
+    if not all((graph_dir / f).is_file() for f in (GRAPH_FILE, META_FILE, DESC_FILE)):
+        raise InputError(graph_dir, f"not a graph folder (needs {GRAPH_FILE}, {DESC_FILE} and {META_FILE})")
     meta = json.loads((graph_dir / META_FILE).read_text())
     if meta.get("format") != GRAPH_FORMAT:
         raise InputError(graph_dir, f"a graph of format {meta.get('format')!r}, not {GRAPH_FORMAT!r}: rebuild it")
+    return meta
+
+
+def load_graph(graph_dir):
+    """(heterograph, metadata) saved by ``save_graph``."""
+    import dgl
+    import torch
+
+    graph_dir = Path(graph_dir)
+    meta = load_meta(graph_dir)
     graphs, _ = dgl.load_graphs(str(graph_dir / GRAPH_FILE))
-    return graphs[0], meta
+    g = graphs[0]
+    desc = np.load(graph_dir / DESC_FILE)
+    if desc.shape[0] != g.num_nodes("keypoint"):
+        raise InputError(graph_dir / DESC_FILE, f"{desc.shape[0]} descriptors for {g.num_nodes('keypoint')} keypoints")
+    g.nodes["keypoint"].data["desc"] = torch.from_numpy(desc)
+    return g, meta
+
+
+def load_scoring_inputs(graph_dir):
+    """The map's ``model.scoring_inputs`` as saved with its graph: all whole-map scoring reads."""
+    import torch
+
+    load_meta(graph_dir)
+    path = Path(graph_dir) / SCORING_FILE
+    if not path.is_file():
+        raise InputError(graph_dir, f"not a graph folder (needs {SCORING_FILE})")
+    with np.load(path) as z:
+        return {"desc_sum": torch.from_numpy(z["desc_sum"]), "knn": torch.from_numpy(z["knn"]) if "knn" in z else None}
 
 
 def load_query_arrays(graph_dir, name):

@@ -108,8 +108,9 @@ def build(in_width, conf=None, seed=0):
 
 
 @torch.no_grad()
-def score_map(model, g):
-    """Every point's score in one pass (numpy float32, in point order).
+def score_map_dgl(model, g):
+    """Every point's score in one pass through ``forward`` (numpy float32, in point order): the
+    reference ``score_points`` is tested against.
 
     The whole graph's own ``visibility`` and ``knn`` relations stand in for the two blocks: they
     are the edges ``sampler.full_blocks`` would sample, in the graph's fixed order, without the
@@ -118,4 +119,82 @@ def score_map(model, g):
     return model([g, g], input_features(g, slice(None))).numpy()
 
 
-__all__ = ["INPUTS", "G2_KINDS", "ModelConfig", "MapSparsifier", "build", "score_map"]
+@torch.no_grad()
+def scoring_inputs(g, chunk=1 << 18):
+    """The whole map's input to ``score_points``: ``desc_sum`` (N_p, D) float32, each point's sum of
+    its keypoints' descriptors (what g1 aggregates: it is linear, so the sum can be taken once per
+    map, not once per scoring), and ``knn`` (N_p, k+1) int64, each point's kNN in-neighbours
+    (itself included). Built from ``input_features`` only, like every input of the model."""
+    n_p = g.num_nodes("point")
+    kp, point = g.edges(etype=VISIBILITY)
+    desc_sum = torch.zeros(n_p, g.nodes["keypoint"].data["desc"].shape[1])
+    for lo in range(0, len(kp), chunk):  # float32 copies of one chunk at a time, not of all descriptors
+        desc_sum.index_add_(0, point[lo : lo + chunk], input_features(g, kp[lo : lo + chunk]))
+    src, dst = g.edges(etype=KNN)
+    order = torch.argsort(dst, stable=True)
+    if n_p and len(dst) % n_p == 0 and (dst[order].view(n_p, -1) == torch.arange(n_p)[:, None]).all():
+        knn = src[order].view(n_p, -1)
+    else:  # not the graph module's fixed k+1 in-neighbours: score_map falls back to forward
+        knn = None
+    return {"desc_sum": desc_sum, "knn": knn}
+
+
+def _neighbour_matrix(knn, values, n_src):
+    """Sparse CSR (N_p, n_src) with row i holding ``values[i]`` at the columns ``knn`` gives; ``values``
+    of shape (N_p, k+1, H) spreads head h over columns h*N_p + j (one SpMM for all heads)."""
+    n, k = knn.shape
+    heads = values.shape[2] if values.dim() == 3 else 1
+    cols = (knn[:, :, None] + n * torch.arange(heads)).reshape(-1) if heads > 1 else knn.reshape(-1)
+    crow = torch.arange(0, n * k * heads + 1, k * heads)
+    return torch.sparse_csr_tensor(crow, cols, values.reshape(-1).contiguous(), size=(n, n_src))
+
+
+@torch.no_grad()
+def score_points(model, desc_sum, knn):
+    """Every point's score from ``scoring_inputs``: the same equations as ``forward`` over the whole
+    map, with g2's neighbourhood a fixed (N_p, k+1) table, so its aggregation is one sparse matrix
+    product (MKL's SpMM) instead of DGL's edge-wise kernels: 4-5x quicker at the paper's size."""
+    import warnings
+
+    model.eval()
+    conf, g1, g2 = model.conf, model.g1, model.g2
+    n = len(desc_sum)
+    f_desc = torch.nn.functional.leaky_relu_(torch.addmm(g1.bias, desc_sum, g1.weight), model.act.negative_slope)
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta")
+        if conf.g2.startswith("gat"):
+            heads, width = g2._num_heads, g2._out_feats
+            w = g2.fc.weight.view(heads, width, -1)  # (H, F, D)
+            z = torch.matmul(f_desc, w.transpose(1, 2))  # (H, N_p, F): W_h f_j, head-major for the SpMM
+            # a_l·(W_h f) = (a_l W_h)·f: both attention terms from one narrow product, not from z
+            w_attn = torch.cat(
+                [(w * g2.attn_l.view(heads, width, 1)).sum(1), (w * g2.attn_r.view(heads, width, 1)).sum(1)]
+            )
+            el, er = (f_desc @ w_attn.T).split(heads, dim=1)
+            a = torch.softmax(g2.leaky_relu(el[knn] + er[:, None, :]), dim=1)  # (N_p, k+1, H): edge_softmax
+            summed = _neighbour_matrix(knn, a, heads * n) @ z.view(heads * n, width)  # Σ_h Σ_j a_ijh W_h f_j
+            bias = g2.bias.view(heads, width)
+            if conf.g2 == "gat-sum":
+                f_knn = summed + bias.sum(0)
+            else:
+                f_knn = torch.nn.functional.elu(summed / heads + bias.mean(0))
+        else:
+            mean = _neighbour_matrix(knn, torch.full(knn.shape, 1.0 / knn.shape[1]), n)
+            if conf.g2 == "graphconv":  # norm="right": the in-neighbours' mean, weight first (in > out)
+                f = mean @ (f_desc @ g2.weight) + g2.bias
+            else:  # SAGEConv("mean"): fc_self(h_i) + fc_neigh(mean of h_j)
+                f = g2.fc_self(f_desc) + mean @ g2.fc_neigh(f_desc)
+            f_knn = model.act(f)
+    return torch.sigmoid(model.g3(f_knn)).squeeze(-1).numpy()
+
+
+def score_map(model, g, inputs=None):
+    """Every point's score in one pass (numpy float32, in point order); ``inputs``: the map's
+    ``scoring_inputs`` if already at hand (a graph folder keeps them)."""
+    inputs = inputs or scoring_inputs(g)
+    if inputs["knn"] is None:
+        return score_map_dgl(model, g)
+    return score_points(model, inputs["desc_sum"], inputs["knn"])
+
+
+__all__ = ["INPUTS", "G2_KINDS", "ModelConfig", "MapSparsifier", "build", "score_map", "score_points", "scoring_inputs"]

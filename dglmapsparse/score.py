@@ -1,8 +1,9 @@
 """Score every point of a map with a trained GNN (paper Sec. 3.4), in one pass on the CPU.
 
 ``dglmapsparse score --graph G --checkpoint C --out SCORES.npz`` runs the model over the whole
-map graph at once (``model.score_map``: g1 over every visibility edge, g2 over every kNN edge),
-which gives each point the score the per-image subgraph path gives it (tested to 1e-5). Writes ``SCORES.npz``
+map at once (``model.score_points``: g1 on each point's descriptor sum, g2 as one sparse product over
+the kNN table, both saved with the graph), which gives each point the score the per-image subgraph
+path and ``forward`` give it (tested to 1e-5). Writes ``SCORES.npz``
 (``score``: float32 per point, plus the map's point count and the checkpoint it came from) and
 ``SCORES.png``, the score histogram (the paper finds it close to binary).
 """
@@ -14,21 +15,24 @@ from pathlib import Path
 
 import numpy as np
 
-from .graph import load_graph
+from .graph import load_meta, load_scoring_inputs
 from .io_utils import InputError, atomic_file
 
 SCORES_FORMAT = "dglmapsparse-scores/1"
 
 
-def score_graph(model, g):
-    from .model import score_map
+def score_inputs(model, inputs):
+    """Every point's score from a map's ``scoring_inputs`` (see ``graph.load_scoring_inputs``)."""
+    from .model import score_points
 
-    if g.num_nodes("point") == 0:
+    n_points, width = inputs["desc_sum"].shape
+    if n_points == 0:
         raise InputError("--graph", "the map has no points to score")
-    width = g.nodes["keypoint"].data["desc"].shape[1]
     if width != model.in_width:
         raise InputError("--checkpoint", f"a model of {model.in_width}-D descriptors; this map's are {width}-D")
-    return score_map(model, g)
+    if inputs["knn"] is None:
+        raise InputError("--graph", "its kNN relation has not k+1 in-edges per point: rebuild it with `graph`")
+    return score_points(model, inputs["desc_sum"], inputs["knn"])
 
 
 def write_scores(out, scores, info):
@@ -80,9 +84,10 @@ def main(graph_dir, checkpoint, out):
     from .train import model_from_checkpoint
 
     model, doc = model_from_checkpoint(checkpoint)
-    g, meta = load_graph(graph_dir)
+    meta = load_meta(graph_dir)
+    inputs = load_scoring_inputs(graph_dir)  # not the heterograph: scoring reads no keypoint
     t = time.perf_counter()
-    scores = score_graph(model, g)
+    scores = score_inputs(model, inputs)
     seconds = time.perf_counter() - t
     info = dict(graph=str(Path(graph_dir).absolute()), map=meta["map"], checkpoint=str(Path(checkpoint).absolute()),
                 epoch=doc["epoch"], n_map_points=len(scores), seconds=round(seconds, 3))  # fmt: skip

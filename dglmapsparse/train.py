@@ -29,11 +29,11 @@ import numpy as np
 import torch
 
 from . import config as config_mod
-from .graph import load_graph
+from .graph import load_graph, load_meta, load_scoring_inputs
 from .io_utils import InputError, atomic_file
 from .labels import load_labels
 from .losses import LossConfig, to_torch_sparse, total_loss, training_area
-from .model import ModelConfig, blocks_input, build, score_map, scored_points
+from .model import ModelConfig, blocks_input, build, score_points, scored_points
 
 logger = logging.getLogger(__name__)
 
@@ -128,12 +128,12 @@ class Validation:
     sensors: Optional[List[str]] = None
 
 
-def validate(model, g, val: Validation, conf: TrainConfig, seed):
+def validate(model, inputs, val: Validation, conf: TrainConfig, seed):
     """Recall of the validation queries on the validation map sparsified by the model's scores."""
     from . import evaluate, sparsify
     from .select_points import gnn_selection
 
-    scores = score_map(model, g)
+    scores = score_points(model, inputs["desc_sum"], inputs["knn"])
     sel = gnn_selection(scores, min(conf.val_budget, len(scores)), seed)
     # the stages' own one-line reports would break the progress output
     with tempfile.TemporaryDirectory(prefix="dglmapsparse-val-") as tmp, contextlib.redirect_stdout(io.StringIO()):
@@ -208,7 +208,7 @@ def main(graphs, out, val: Validation, conf: Optional[TrainConfig] = None, seed=
     for d in slices[1:]:
         if d.g.nodes["keypoint"].data["desc"].shape[1] != in_width:
             raise InputError(d.name, f"descriptors of another size than {slices[0].name}'s {in_width}")
-    val_g, _ = load_graph(val.graph)
+    val_inputs = load_scoring_inputs(val.graph)
     model = build(in_width, conf.model, seed)
     opt = torch.optim.AdamW(model.parameters(), lr=conf.lr, betas=tuple(conf.betas), weight_decay=conf.weight_decay)
     metrics, best, start = [], None, 0
@@ -240,7 +240,7 @@ def main(graphs, out, val: Validation, conf: Optional[TrainConfig] = None, seed=
             sums += [float(loss), float(l_bce), float(l_kc)]
             bar.set_postfix(L=f"{float(loss):.3f}", bce=f"{float(l_bce):.3f}", kc=f"{float(l_kc):.2f}")
         train_s = time.perf_counter() - t0
-        v = validate(model, val_g, val, conf, seed)
+        v = validate(model, val_inputs, val, conf, seed)
         mean = sums / len(batches)
         val_s = time.perf_counter() - t0 - train_s
         row = dict(epoch=epoch, loss=mean[0], bce=mean[1], kc=mean[2], train_seconds=round(train_s, 2),
@@ -313,7 +313,7 @@ def run(args):
         conf = config_mod.override(conf, config_mod.read_json(args.config), args.config)
     if args.epochs is not None:
         conf = config_mod.override(conf, {"epochs": args.epochs}, "--epochs")
-    _, meta = load_graph(args.val_graph)
+    meta = load_meta(args.val_graph)
     sensors = args.val_sensors.split(",") if args.val_sensors else None
     val = Validation(args.val_graph, args.val_map or meta["map"], args.val_query, args.val_pairs, sensors)
     main(args.graph, args.out, val, conf, args.seed, args.resume)

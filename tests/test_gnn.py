@@ -42,7 +42,11 @@ def quick_conf(**changes):
 def test_subgraph_and_whole_map_scores_agree(trainable, kind):
     g, _ = G.load_graph(trainable)
     net = model.build(128, model.ModelConfig(g2=kind), seed=3)
-    whole = model.score_map(net, g)
+    whole = model.score_map(net, g)  # score_points on the kNN table, one SpMM
+    # ... equal to forward over the whole graph, and to the inputs saved with the graph
+    np.testing.assert_allclose(whole, model.score_map_dgl(net, g), atol=1e-5, rtol=0)
+    saved = G.load_scoring_inputs(trainable)
+    np.testing.assert_allclose(score.score_inputs(net, saved), whole, atol=1e-6, rtol=0)
     seen = np.zeros(g.num_nodes("point"), bool)
     with torch.no_grad():
         for image in range(g.num_nodes("image")):
@@ -168,8 +172,8 @@ def test_training_is_seeded_and_resumes_to_the_same_weights(trainable, val, tmp_
     # same checkpoint, same scores
     net, _ = train.model_from_checkpoint(tmp_path / "a" / "best.pt")
     net_b, _ = train.model_from_checkpoint(tmp_path / "b" / "best.pt")
-    g, _ = G.load_graph(trainable)
-    assert np.array_equal(score.score_graph(net, g), score.score_graph(net_b, g))
+    inputs = G.load_scoring_inputs(trainable)
+    assert np.array_equal(score.score_inputs(net, inputs), score.score_inputs(net_b, inputs))
 
 
 def test_no_query_derived_data_reaches_the_model(trainable, tiny_graph, synth_tiny, tmp_path):
@@ -254,4 +258,4 @@ def test_train_score_select_sparsify_cli(trainable, val, synth_tiny, tmp_path):
     assert result.returncode == 2 and "short.npz" in result.stderr and not (tmp_path / "x.json").exists()
     net = model.build(64, seed=0)
     with pytest.raises(InputError, match="64-D descriptors"):
-        score.score_graph(net, G.load_graph(trainable)[0])
+        score.score_inputs(net, G.load_scoring_inputs(trainable))
