@@ -120,33 +120,51 @@ def score_map_dgl(model, g):
 
 
 @torch.no_grad()
-def scoring_inputs(g, chunk=1 << 18):
+def scoring_inputs(g):
     """The whole map's input to ``score_points``: ``desc_sum`` (N_p, D) float32, each point's sum of
     its keypoints' descriptors (what g1 aggregates: it is linear, so the sum can be taken once per
     map, not once per scoring), and ``knn`` (N_p, k+1) int64, each point's kNN in-neighbours
     (itself included). Built from ``input_features`` only, like every input of the model."""
+    import warnings
+
     n_p = g.num_nodes("point")
     kp, point = g.edges(etype=VISIBILITY)
-    desc_sum = torch.zeros(n_p, g.nodes["keypoint"].data["desc"].shape[1])
-    for lo in range(0, len(kp), chunk):  # float32 copies of one chunk at a time, not of all descriptors
-        desc_sum.index_add_(0, point[lo : lo + chunk], input_features(g, kp[lo : lo + chunk]))
+    # the sum as a sparse (points x keypoints) product: MKL's SpMM is 2x quicker than index_add_
+    counts = torch.bincount(point, minlength=n_p)
+    crow = torch.cat([torch.zeros(1, dtype=torch.int64), counts.cumsum(0)])
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta")
+        by_point = torch.sparse_csr_tensor(crow, kp[torch.argsort(point)], torch.ones(len(kp)), size=(n_p, len(kp)))
+        desc_sum = by_point @ input_features(g, slice(None))
+    return {"desc_sum": desc_sum, "knn": knn_table(g)}
+
+
+def knn_table(g):
+    """(N_p, k+1) in-neighbours of each point over the kNN relation (itself among them), or None
+    when points have different in-degrees (a graph not built by ``graph``: forward is used then)."""
+    n_p = g.num_nodes("point")
     src, dst = g.edges(etype=KNN)
+    if n_p == 0 or len(dst) % n_p:
+        return None
+    k = len(dst) // n_p - 1
+    points = torch.arange(n_p)
+    # graph.build_graph's order: k neighbours per point, point by point, then one self-loop per point
+    if torch.equal(dst[: n_p * k], points.repeat_interleave(k)) and torch.equal(dst[n_p * k :], points):
+        return torch.cat([src[: n_p * k].view(n_p, k), src[n_p * k :, None]], dim=1)
     order = torch.argsort(dst, stable=True)
-    if n_p and len(dst) % n_p == 0 and (dst[order].view(n_p, -1) == torch.arange(n_p)[:, None]).all():
-        knn = src[order].view(n_p, -1)
-    else:  # not the graph module's fixed k+1 in-neighbours: score_map falls back to forward
-        knn = None
-    return {"desc_sum": desc_sum, "knn": knn}
+    if not torch.equal(dst[order].view(n_p, -1), points[:, None].expand(n_p, k + 1)):
+        return None
+    return src[order].view(n_p, -1)
 
 
-def _neighbour_matrix(knn, values, n_src):
-    """Sparse CSR (N_p, n_src) with row i holding ``values[i]`` at the columns ``knn`` gives; ``values``
-    of shape (N_p, k+1, H) spreads head h over columns h*N_p + j (one SpMM for all heads)."""
+def _neighbour_matrix(knn, values, heads=1):
+    """Sparse CSR (N_p, N_p * heads): row i holds ``values[i]`` ((heads, k+1), or (k+1,)) at the
+    columns j * heads + h of its neighbours j, so that one SpMM with features laid out as
+    (N_p * heads, F) (a (N_p, heads, F) tensor, viewed) sums over neighbours and heads at once."""
     n, k = knn.shape
-    heads = values.shape[2] if values.dim() == 3 else 1
-    cols = (knn[:, :, None] + n * torch.arange(heads)).reshape(-1) if heads > 1 else knn.reshape(-1)
+    cols = (knn[:, None, :] * heads + torch.arange(heads)[None, :, None]).reshape(-1)
     crow = torch.arange(0, n * k * heads + 1, k * heads)
-    return torch.sparse_csr_tensor(crow, cols, values.reshape(-1).contiguous(), size=(n, n_src))
+    return torch.sparse_csr_tensor(crow, cols, values.reshape(-1).contiguous(), size=(n, n * heads))
 
 
 @torch.no_grad()
@@ -164,22 +182,26 @@ def score_points(model, desc_sum, knn):
         warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta")
         if conf.g2.startswith("gat"):
             heads, width = g2._num_heads, g2._out_feats
-            w = g2.fc.weight.view(heads, width, -1)  # (H, F, D)
-            z = torch.matmul(f_desc, w.transpose(1, 2))  # (H, N_p, F): W_h f_j, head-major for the SpMM
+            z = g2.fc(f_desc)  # (N_p, H * F): W_h f_j
             # a_l·(W_h f) = (a_l W_h)·f: both attention terms from one narrow product, not from z
+            w = g2.fc.weight.view(heads, width, -1)  # (H, F, D)
             w_attn = torch.cat(
                 [(w * g2.attn_l.view(heads, width, 1)).sum(1), (w * g2.attn_r.view(heads, width, 1)).sum(1)]
             )
-            el, er = (f_desc @ w_attn.T).split(heads, dim=1)
-            a = torch.softmax(g2.leaky_relu(el[knn] + er[:, None, :]), dim=1)  # (N_p, k+1, H): edge_softmax
-            summed = _neighbour_matrix(knn, a, heads * n) @ z.view(heads * n, width)  # Σ_h Σ_j a_ijh W_h f_j
+            el, er = (f_desc @ w_attn.T).split(heads, dim=1)  # (N_p, H) each
+            e = (el[knn] + er[:, None, :]).transpose(1, 2).contiguous()  # (N_p, H, k+1): softmax along rows
+            a = torch.nn.functional.leaky_relu_(e, g2.leaky_relu.negative_slope)
+            # edge_softmax over each point's k+1 neighbours, by hand: torch's kernel is slow on rows this short
+            a = a.sub_(a.amax(dim=-1, keepdim=True)).exp_()
+            a = a.div_(a.sum(dim=-1, keepdim=True))
+            summed = _neighbour_matrix(knn, a, heads) @ z.view(n * heads, width)  # Σ_h Σ_j a_ijh W_h f_j
             bias = g2.bias.view(heads, width)
             if conf.g2 == "gat-sum":
                 f_knn = summed + bias.sum(0)
             else:
                 f_knn = torch.nn.functional.elu(summed / heads + bias.mean(0))
         else:
-            mean = _neighbour_matrix(knn, torch.full(knn.shape, 1.0 / knn.shape[1]), n)
+            mean = _neighbour_matrix(knn, torch.full(knn.shape, 1.0 / knn.shape[1]))
             if conf.g2 == "graphconv":  # norm="right": the in-neighbours' mean, weight first (in > out)
                 f = mean @ (f_desc @ g2.weight) + g2.bias
             else:  # SAGEConv("mean"): fc_self(h_i) + fc_neigh(mean of h_j)

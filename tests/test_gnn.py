@@ -9,7 +9,7 @@ import torch
 from conftest import run_cli
 
 from dglmapsparse import graph as G
-from dglmapsparse import labels, localize, losses, model, sampler, score, select_points, sparsify, train
+from dglmapsparse import kapture_io, labels, localize, losses, model, sampler, score, select_points, sparsify, train
 from dglmapsparse.io_utils import InputError
 
 # the map-side fields the graph may hold; anything query-derived would be a leak into the blocks
@@ -75,6 +75,22 @@ def test_gradients_reach_every_layer(trainable, kind):
         assert p.grad is not None and float(p.grad.abs().sum()) > 0, name
 
 
+def test_knn_table_in_any_edge_order(trainable):
+    import dgl
+
+    g, _ = G.load_graph(trainable)
+    table = model.knn_table(g)
+    src, dst = g.edges(etype=G.KNN)
+    assert table.shape == (g.num_nodes("point"), 10) and torch.equal(table[:, -1], torch.arange(len(table)))
+    assert torch.equal(torch.sort(table.reshape(-1)).values, torch.sort(src).values)
+    order = torch.randperm(len(src), generator=torch.Generator().manual_seed(0))
+    shuffled = dgl.heterograph({G.KNN: (src[order], dst[order])}, {"point": g.num_nodes("point")})
+    again = model.knn_table(shuffled)
+    assert torch.equal(torch.sort(again, dim=1).values, torch.sort(table, dim=1).values)
+    dropped = dgl.heterograph({G.KNN: (src[1:], dst[1:])}, {"point": g.num_nodes("point")})
+    assert model.knn_table(dropped) is None  # unequal in-degrees: score_map uses forward
+
+
 def test_kcover_loss_is_the_hand_computation():
     # 3 images over 4 points: φ_0 = {0, 1}, φ_1 = {1, 2, 3}, φ_2 = {3}
     phi = torch.tensor([[1, 1, 0, 0], [0, 1, 1, 1], [0, 0, 0, 1]], dtype=torch.float32).to_sparse()
@@ -99,7 +115,7 @@ def test_losses_use_the_training_area_and_image_point_sets(trainable):
     assert a.max() == 1 and a.sum() == len(set(zip(image.tolist(), point.tolist())))
 
 
-def test_bce_alone_fits_the_training_labels(trainable):
+def test_bce_alone_fits_the_training_labels(trainable, synth_tiny):
     data = train.SliceData.load(trainable)
     conf = quick_conf(loss={"terms": "bce-only"})
     net = model.build(128, conf.model, seed=0)
@@ -113,6 +129,19 @@ def test_bce_alone_fits_the_training_labels(trainable):
         opt.step()
     end = float(train.step_loss(net, data, everything, conf)[1])
     assert end < 0.5 * start, (start, end)
+
+    # descriptors stored as float16 (the default) give the fitted model the scores and the
+    # selections that float32 ones give
+    kmap = kapture_io.load_map(synth_tiny / "slice0" / "map", descriptor_dtype="float32")
+    g32, _, _ = G.build_graph(kmap, conf=G.GraphConfig(descriptor_dtype="float32"))
+    assert g32.nodes["keypoint"].data["desc"].dtype == torch.float32
+    assert data.g.nodes["keypoint"].data["desc"].dtype == torch.float16
+    s16, s32 = model.score_map(net, data.g), model.score_map(net, g32)
+    assert s32.std() > 0.05 and np.abs(s16 - s32).max() < 5e-3 and np.abs(s16 - s32).mean() < 1e-4
+    for budget in (50, 150, 400):
+        assert np.array_equal(select_points.gnn_points(s16, budget, 0), select_points.gnn_points(s32, budget, 0))
+        top16, top32 = np.argsort(-s16)[:budget], np.argsort(-s32)[:budget]
+        assert len(np.intersect1d(top16, top32)) >= 0.98 * budget
 
 
 def weights(path):
