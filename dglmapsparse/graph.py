@@ -57,7 +57,7 @@ def knn_edges(xyz: np.ndarray, k: int):
     k_eff = min(k, n - 1)
     if k_eff <= 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    _, idx = cKDTree(xyz).query(xyz, k=k_eff + 1)
+    _, idx = cKDTree(xyz).query(xyz, k=k_eff + 1, workers=-1)  # every core; the same result
     idx = idx.reshape(n, k_eff + 1)
     # Usually column 0 is the point itself; with duplicated positions it can be elsewhere,
     # or absent (then the farthest of the k+1 is dropped instead).

@@ -1,8 +1,10 @@
 """Read a kapture map, and optionally a kapture of localized queries, into numpy arrays.
 
-Everything structural goes through the ``kapture`` package's own readers; keypoints and
-descriptors stay numpy arrays (one read per image file), and only the keypoints that observe a
-3D point are kept, because those are the graph's keypoint nodes.
+Everything structural goes through the ``kapture`` package's own readers, except
+``reconstruction/observations.txt``: kapture's reader takes 10 s on a paper map, so a vectorized
+reader parses kapture's grammar (tests/test_fast_reader.py holds it to kapture's arrays and
+errors). Keypoints and descriptors stay numpy arrays (one read per image file), and only the
+keypoints that observe a 3D point are kept, because those are the graph's keypoint nodes.
 
 A *localized query kapture* is an ordinary kapture folder holding the query images
 (``sensors/``), their keypoints and descriptors, the estimated poses, and
@@ -11,6 +13,7 @@ A *localized query kapture* is an ordinary kapture folder holding the query imag
 """
 
 import argparse
+import contextlib
 import logging
 import shutil
 import warnings
@@ -21,6 +24,7 @@ from typing import List, Optional
 import kapture
 import kapture.io.csv as kcsv
 import numpy as np
+import quaternion
 from kapture.io.features import (
     FEATURE_FILE_EXTENSION,
     get_descriptors_fullpath,
@@ -30,6 +34,7 @@ from kapture.io.features import (
     image_keypoints_from_file,
 )
 
+from . import observations_text
 from .io_utils import InputError
 
 logger = logging.getLogger(__name__)
@@ -130,9 +135,11 @@ def image_set(kd, path):
     if trajectories is not None and kd.rigs is not None and len(kd.rigs) > 0:
         trajectories = kapture.rigs_remove(trajectories, kd.rigs)
     center = np.full((len(records), 3), np.nan)
-    for i, (ts, sensor, _) in enumerate(records):
-        if trajectories is not None and (ts, sensor) in trajectories:
-            center[i] = trajectories[ts, sensor].inverse().t.ravel()
+    posed = [
+        i for i, (ts, sensor, _) in enumerate(records) if trajectories is not None and (ts, sensor) in trajectories
+    ]
+    if posed:
+        center[posed] = camera_centers([trajectories[records[i][0], records[i][1]] for i in posed])
     sensor_index = {s: i for i, s in enumerate(sensor_ids)}
     session_index = {s: i for i, s in enumerate(session_names)}
     return ImageSet(
@@ -145,6 +152,29 @@ def image_set(kd, path):
         center=center,
         n_keypoints=np.zeros(len(records), dtype=np.int64),
     )
+
+
+def camera_centers(poses):
+    """(N, 3) ``pose.inverse().t`` of kapture world-to-camera poses, bit for bit: kapture's
+    inverse() calls a numba function whose compilation costs 1-2 s in every process, so its
+    arithmetic is repeated here on all poses at once, in the same order of operations."""
+    q = quaternion.as_float_array(np.array([p.r for p in poses]))
+    t = np.stack([p.t for p in poses]).reshape(-1, 3, 1)
+    with np.errstate(divide="ignore", invalid="ignore"):  # a zero quaternion gives NaN, as in kapture
+        norm = q[:, 0] * q[:, 0] + q[:, 1] * q[:, 1] + q[:, 2] * q[:, 2] + q[:, 3] * q[:, 3]
+        w, x, y, z = q[:, 0] / norm, -q[:, 1] / norm, -q[:, 2] / norm, -q[:, 3] / norm  # r.inverse()
+        # kapture.core.PoseTransform._as_rotation_matrix_njit of the inverse
+        n = w * w + x * x + y * y + z * z
+        unit = np.abs(n - 1.0) < 1e-14
+        rot = np.empty((len(q), 3, 3))
+        entries = (y**2 + z**2, x * y - z * w, x * z + y * w,
+                   x * y + z * w, x**2 + z**2, y * z - x * w,
+                   x * z - y * w, y * z + x * w, x**2 + y**2)  # fmt: skip
+        for k, v in enumerate(entries):
+            i, j = divmod(k, 3)
+            scaled = np.where(unit, 2 * v, 2 * v / n)
+            rot[:, i, j] = 1 - scaled if i == j else scaled
+    return np.matmul(rot, t * -1.0)[:, :, 0]  # a stack of the 3x3 @ 3x1 products inverse() makes
 
 
 def feature_types(kd, path, keypoints_type):
@@ -165,11 +195,57 @@ def feature_types(kd, path, keypoints_type):
     return keypoints_type, desc_types[0]
 
 
-def read_observations(path, keypoints_type, image_names, n_points):
-    """Flat (point, image, keypoint) arrays from kapture's observations reader."""
+@contextlib.contextmanager
+def _small_pages():
+    """Without numpy's madvise(MADV_HUGEPAGE) of its arrays of 4 MB or more, while reading a map:
+    where the kernel compacts memory to find huge pages (transparent_hugepage/defrag = madvise,
+    as on the paper's machine), the 720 MB descriptor array of a paper map took 1-2 s of system
+    time to fault in, against 0.2 s in 4 kB pages."""
+    set_hugepage = getattr(np.core.multiarray, "_set_madvise_hugepage", None)  # numpy >= 1.20
+    if set_hugepage is None:
+        yield
+        return
+    previous = set_hugepage(False)
+    try:
+        yield
+    finally:
+        set_hugepage(previous)
+
+
+@_small_pages()
+def read_observations(path, keypoints_type, image_names, n_points, reader="fast"):
+    """Flat (point, image, keypoint) arrays of the observations of ``keypoints_type``, sorted by
+    (image, keypoint). ``reader="kapture"`` reads them with kapture's own reader, the reference
+    the default vectorized reader is tested against: both give the same arrays and errors."""
+    if reader not in ("fast", "kapture"):
+        raise ValueError(f"reader must be 'fast' or 'kapture', not {reader!r}")
     obs_file = Path(path) / "reconstruction" / "observations.txt"
     if not obs_file.is_file():
         raise InputError(obs_file, "missing: the kapture has no observations")
+    parsed = observations_text.read(obs_file, keypoints_type, image_names) if reader == "fast" else None
+    if parsed is None:  # asked for, or a file the fast reader leaves to kapture (e.g. a bad line)
+        parsed = _observations_kapture(obs_file, keypoints_type, image_names)
+    point, image, keypoint = parsed
+    if len(point) == 0:
+        raise InputError(obs_file, f"no observations of keypoint type {keypoints_type!r}")
+    if n_points is not None and (point.max() >= n_points or point.min() < 0):
+        bad = int(point[(point >= n_points) | (point < 0)][0])
+        raise InputError(obs_file, f"point id {bad} does not exist (the map has {n_points} points)")
+    # Sorting by (image, keypoint) lets us read each feature file once, in order.
+    order = _sort_by(image, keypoint)
+    return point[order], image[order], keypoint[order]
+
+
+def _sort_by(major, minor):
+    """np.lexsort((minor, major)); as two stable radix sorts when both fit in 16 bits (8x faster)."""
+    if len(major) == 0 or max(major.max(), minor.max()) > 0xFFFF or min(major.min(), minor.min()) < 0:
+        return np.lexsort((minor, major))
+    order = np.argsort(minor.astype(np.uint16), kind="stable")
+    return order[np.argsort(major[order].astype(np.uint16), kind="stable")]
+
+
+def _observations_kapture(obs_file, keypoints_type, image_names):
+    """(point, image, keypoint) of ``keypoints_type`` from kapture's reader, in its dict's order."""
     try:
         observations = kcsv.observations_from_file(str(obs_file))
     except Exception as e:
@@ -179,26 +255,17 @@ def read_observations(path, keypoints_type, image_names, n_points):
     for point_id in observations.keys():
         for image_name, kp in observations[point_id].get(keypoints_type, []):
             if image_name not in image_index:
-                raise InputError(
-                    obs_file,
-                    f"point {point_id} is observed in image {image_name!r}, which is not in records_camera.txt",
-                )
+                raise observations_text.unknown_image(obs_file, point_id, image_name)
             points.append(point_id)
             images.append(image_index[image_name])
             kps.append(kp)
-    point = np.asarray(points, dtype=np.int64)
-    image = np.asarray(images, dtype=np.int64)
-    keypoint = np.asarray(kps, dtype=np.int64)
-    if len(point) == 0:
-        raise InputError(obs_file, f"no observations of keypoint type {keypoints_type!r}")
-    if n_points is not None and (point.max() >= n_points or point.min() < 0):
-        bad = int(point[(point >= n_points) | (point < 0)][0])
-        raise InputError(obs_file, f"point id {bad} does not exist (the map has {n_points} points)")
-    # Sorting by (image, keypoint) lets us read each feature file once, in order.
-    order = np.lexsort((keypoint, image))
-    return point[order], image[order], keypoint[order]
+    try:
+        return tuple(np.asarray(a, dtype=np.int64) for a in (points, images, kps))
+    except OverflowError as e:  # kapture reads ids of any size
+        raise InputError(obs_file, f"a point or keypoint id does not fit in 64 bits: {e}") from e
 
 
+# The ASCII characters str.strip() removes (chr(b).isspace()): kapture strips every field with it.
 def read_image_features(kp_file, desc_file, kconf, dconf, name):
     """One image's keypoints and descriptors, read with kapture's readers: the one place every
     stage (graph, localize, sparsify) reads feature files. ``kconf`` / ``dconf`` give dtype and
@@ -214,11 +281,19 @@ def read_image_features(kp_file, desc_file, kconf, dconf, name):
         raise InputError(kp_file, f"unreadable feature file pair: {e}") from e
     if len(kps) != len(descs):
         raise InputError(desc_file, f"{len(descs)} descriptors but {len(kps)} keypoints in {kp_file}")
-    if np.issubdtype(descs.dtype, np.floating) and not np.isfinite(descs).all():
+    if np.issubdtype(descs.dtype, np.floating) and not _all_finite(descs):
         raise InputError(desc_file, "descriptors contain NaN or infinite values")
     return kps, descs
 
 
+def _all_finite(a):
+    # A finite sum has no NaN or infinite term (they make it NaN or infinite), and summing takes
+    # a third of isfinite().all()'s time; only an overflowing sum needs the element-wise test.
+    with np.errstate(over="ignore", invalid="ignore"):
+        return bool(np.isfinite(a.sum())) or bool(np.isfinite(a).all())
+
+
+@_small_pages()
 def _read_features(kd, path, images, image, keypoint, keypoints_type, descriptors_type, dtype):
     kconf = kd.keypoints[keypoints_type]
     dconf = kd.descriptors[descriptors_type]

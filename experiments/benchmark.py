@@ -43,7 +43,7 @@ class BenchConfig:
     time_limit: float = 60.0  # s, each exact solver's own limit
     # HiGHS does not check its clock everywhere in MIP presolve (ERGO-Code/HiGHS#1501): a stage past
     # this many times its limit is stopped and reported as such
-    hard_limit_factor: float = 3.0
+    hard_limit_factor: float = 1.5
     test_camera: str = "cam1"
     method: str = "gat-sum"
 
@@ -74,6 +74,8 @@ def stage_synth(d, scale, conf):
 
 
 def stage_graph(d, scale, conf):
+    import dgl  # noqa: F401  (imports are the process's, not the stage's)
+
     from dglmapsparse import graph, kapture_io
 
     t0 = time.perf_counter()
@@ -195,9 +197,10 @@ def run_stage(name, d, scale, conf):
 # ---------------------------------------------------------------- the driver
 
 
-def stage_names(conf, reference):
+def stage_names(conf, reference, exact):
     names = ["synth", "graph", "epoch", "score"]
-    names += [f"ilp:{s}@{k}" for k in range(len(conf.budgets)) for s in conf.solvers]
+    solvers = [s for s in conf.solvers if exact or s == "lp-round"]
+    names += [f"ilp:{s}@{k}" for k in range(len(conf.budgets)) for s in solvers]
     names += ["export", "localize"] + (["localize-kapture"] if reference else [])
     return names
 
@@ -230,11 +233,11 @@ def child(name, d, scale, conf, log, hard_limit=None):
     return out, peak_gb(rusage)
 
 
-def run_scale(out, scale, conf, reference, fresh):
+def run_scale(out, scale, conf, reference, fresh, exact):
     d = out / f"scale-{scale:g}"
     d.mkdir(parents=True, exist_ok=True)
     results = {}
-    for name in stage_names(conf, reference):
+    for name in stage_names(conf, reference, exact):
         path = d / f"{name.replace(':', '-').replace('@', '-')}.json"
         if path.is_file() and not fresh:
             results[name] = json.loads(path.read_text())
@@ -273,7 +276,8 @@ def slopes(by_scale):
     kpts = {s: r["graph"]["n_keypoint"] for s, r in by_scale.items()}
     out = {}
     names = [(label, stage, key) for label, stage, key in ROWS] + [
-        (f"ILP(map) {name[4:]}", name, "seconds") for name in next(iter(by_scale.values())) if name.startswith("ilp:")
+        (f"ILP(map) {name[4:]}", name, "seconds")
+        for name in sorted({n for r in by_scale.values() for n in r if n.startswith("ilp:")})
     ]
     for label, stage, key in names:
         pts = [(kpts[s], row_seconds(r, stage, key)) for s, r in by_scale.items() if row_seconds(r, stage, key)]
@@ -333,11 +337,12 @@ def machine():
     return f"{cpu}, {os.cpu_count()} cores, {mem:.0f} GB, {platform.system()} {platform.release()}"
 
 
-def main(out="runs/benchmark", scales=(1.0,), conf=None, reference=True, fresh=False):
+def main(out="runs/benchmark", scales=(1.0,), conf=None, reference=True, fresh=False, exact_at=(1.0,)):
     conf = conf or BenchConfig()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    by_scale = {s: run_scale(out, s, conf, reference and s == 1.0, fresh) for s in scales}
+    by_scale = {s: run_scale(out, s, conf, reference and s == 1.0, fresh, exact_at is None or s in exact_at)
+                for s in scales}  # fmt: skip
     doc = dict(config=asdict(conf), machine=machine(), date=time.strftime("%Y-%m-%d"),
                results={f"{s:g}": r for s, r in by_scale.items()},
                slopes=slopes(by_scale) if len(by_scale) > 1 else {})  # fmt: skip
@@ -354,6 +359,12 @@ def parse_args(argv=None):
     parser.add_argument("--scale", default="1", help="comma-separated sizes relative to the paper slice")
     parser.add_argument("--time-limit", type=float, default=BenchConfig.time_limit, help="exact ILP solvers' limit")
     parser.add_argument("--no-reference", action="store_true", help="skip kapture-localization's localizer")
+    parser.add_argument(
+        "--exact-at",
+        default="1",
+        help="sizes at which the exact solvers (cbc, highs) run too, or 'all' (lp-round runs at every size): "
+        "they stop at their time limit at these sizes, so their time does not grow with the map",
+    )
     parser.add_argument("--fresh", action="store_true", help="redo stages finished by an earlier run")
     for name in ("stage", "stage-dir", "stage-scale", "stage-config"):  # the child's
         parser.add_argument(f"--{name}", help=argparse.SUPPRESS)
@@ -370,4 +381,5 @@ if __name__ == "__main__":
         print("BENCH " + json.dumps(result, default=float), flush=True)
     else:
         scales = tuple(float(x) for x in args.scale.split(","))
-        main(args.out, scales, BenchConfig(time_limit=args.time_limit), not args.no_reference, args.fresh)
+        exact_at = None if args.exact_at == "all" else tuple(float(x) for x in args.exact_at.split(","))
+        main(args.out, scales, BenchConfig(time_limit=args.time_limit), not args.no_reference, args.fresh, exact_at)
