@@ -24,7 +24,7 @@ from typing import Dict, Optional
 
 import numpy as np
 
-from .io_utils import InputError, atomic_dir
+from .io_utils import InputError, atomic_dir, save_npy
 
 logger = logging.getLogger(__name__)
 
@@ -38,7 +38,7 @@ UNASSIGNED = -1
 GRAPH_FILE, META_FILE = "graph.bin", "meta.json"
 # DGL's serializer takes 3 s for the paper slice's float16 descriptors that np.save writes in 0.4 s
 DESC_FILE = "keypoint_desc.npy"
-SCORING_FILE = "scoring_inputs.npz"  # model.scoring_inputs, computed once per map
+SCORING_FILES = {"desc_sum": "point_desc_sum.npy", "knn": "point_knn.npy"}  # model.scoring_inputs, once per map
 # 2: no query-derived field on the points, unassigned split -1; 3: descriptors and scoring inputs beside graph.bin
 GRAPH_FORMAT = "dglmapsparse-graph/3"
 
@@ -169,8 +169,10 @@ def save_graph(out, g, meta, query_arrays=None):
             dgl.save_graphs(str(tmp / GRAPH_FILE), [g])
         finally:
             g.nodes["keypoint"].data["desc"] = desc
-        np.save(tmp / DESC_FILE, desc.numpy())
-        np.savez(tmp / SCORING_FILE, **{k: v.numpy() for k, v in inputs.items() if v is not None})
+        save_npy(tmp / DESC_FILE, desc.numpy())
+        for key, value in inputs.items():
+            if value is not None:
+                save_npy(tmp / SCORING_FILES[key], value.numpy())
         for name, arrays in (query_arrays or {}).items():
             np.savez(tmp / f"queries_{name}.npz", **arrays)
         (tmp / META_FILE).write_text(json.dumps(meta, indent=1))
@@ -208,11 +210,14 @@ def load_scoring_inputs(graph_dir):
     import torch
 
     load_meta(graph_dir)
-    path = Path(graph_dir) / SCORING_FILE
+    path = Path(graph_dir) / SCORING_FILES["desc_sum"]
     if not path.is_file():
-        raise InputError(graph_dir, f"not a graph folder (needs {SCORING_FILE})")
-    with np.load(path) as z:
-        return {"desc_sum": torch.from_numpy(z["desc_sum"]), "knn": torch.from_numpy(z["knn"]) if "knn" in z else None}
+        raise InputError(graph_dir, f"not a graph folder (needs {path.name})")
+    knn = Path(graph_dir) / SCORING_FILES["knn"]
+    return {
+        "desc_sum": torch.from_numpy(np.load(path)),
+        "knn": torch.from_numpy(np.load(knn)) if knn.is_file() else None,
+    }
 
 
 def load_query_arrays(graph_dir, name):

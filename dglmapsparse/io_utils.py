@@ -94,3 +94,20 @@ def run_tool(cmd, log_path, cwd=None):
             f"{Path(str(cmd[1] if cmd[0] == sys.executable else cmd[0])).name} failed (exit {rc}); "
             f"log {log_path}:\n" + "\n".join(tail)
         )
+
+
+# A single write() of a large buffer ran at ~300 MB/s here, 4 MB pieces at ~4 GB/s (np.save of the
+# paper slice's 720 MB of descriptors: 2.4 s against 0.2 s); np.load reads quickly as it is.
+IO_CHUNK = 1 << 22
+
+
+def save_npy(path, array):
+    """np.save, written in IO_CHUNK pieces; np.load reads the file."""
+    import numpy as np
+
+    array = np.ascontiguousarray(array)
+    with open(path, "wb") as f:
+        np.lib.format.write_array_header_1_0(f, np.lib.format.header_data_from_array_1_0(array))
+        data = memoryview(array.reshape(-1)).cast("B") if array.size else memoryview(b"")
+        for lo in range(0, len(data), IO_CHUNK):
+            f.write(data[lo : lo + IO_CHUNK])
