@@ -194,12 +194,10 @@ def score_points(model, desc_sum, knn):
             # edge_softmax over each point's k+1 neighbours, by hand: torch's kernel is slow on rows this short
             a = a.sub_(a.amax(dim=-1, keepdim=True)).exp_()
             a = a.div_(a.sum(dim=-1, keepdim=True))
-            summed = _neighbour_matrix(knn, a, heads) @ z.view(n * heads, width)  # Σ_h Σ_j a_ijh W_h f_j
-            bias = g2.bias.view(heads, width)
-            if conf.g2 == "gat-sum":
-                f_knn = summed + bias.sum(0)
-            else:
-                f_knn = torch.nn.functional.elu(summed / heads + bias.mean(0))
+            bias = g2.bias.view(heads, width).sum(0)
+            # Σ_h (Σ_j a_ijh W_h f_j + b_h): the heads' sum (gat-sum), or their mean after / H
+            summed = torch.addmm(bias, _neighbour_matrix(knn, a, heads), z.view(n * heads, width))
+            f_knn = summed if conf.g2 == "gat-sum" else torch.nn.functional.elu(summed / heads)
         else:
             mean = _neighbour_matrix(knn, torch.full(knn.shape, 1.0 / knn.shape[1]))
             if conf.g2 == "graphconv":  # norm="right": the in-neighbours' mean, weight first (in > out)
@@ -207,7 +205,13 @@ def score_points(model, desc_sum, knn):
             else:  # SAGEConv("mean"): fc_self(h_i) + fc_neigh(mean of h_j)
                 f = g2.fc_self(f_desc) + mean @ g2.fc_neigh(f_desc)
             f_knn = model.act(f)
-    return torch.sigmoid(model.g3(f_knn)).squeeze(-1).numpy()
+    for layer in model.g3:  # forward's g3, its activations in place
+        f_knn = (
+            layer(f_knn)
+            if isinstance(layer, nn.Linear)
+            else torch.nn.functional.leaky_relu_(f_knn, layer.negative_slope)
+        )
+    return torch.sigmoid_(f_knn).squeeze(-1).numpy()
 
 
 def score_map(model, g, inputs=None):
