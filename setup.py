@@ -25,6 +25,7 @@ setup(
         "kapture==1.1.10",  # 1.1.12 drops the .py suffix kapture-localization calls
         "kapture-localization==1.1.10",
         "pycolmap==3.10.0",
+        "poselib==2.0.5",  # the fast localizer's --ransac poselib, tested with this release's Python API
         "PuLP>=3",
         "highspy",
         "scikit-learn",  # probes and metrics (the user listed it)

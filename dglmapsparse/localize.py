@@ -9,7 +9,16 @@ observations, RANSAC PnP with pycolmap). It is what a user of the paper runs, an
 dozens of times: the map's kept keypoints (those observing a point) are matched to each query's
 keypoints by a batched torch matmul with the mutual check, correspondences are deduplicated as
 kapture-localization's default (``ignore``: each query keypoint and each 3D point used once, in
-pair order), and the pose comes from the same pycolmap RANSAC PnP with the same options.
+pair order), and the pose comes from a RANSAC PnP with the same options (``--ransac``):
+``pycolmap`` (default: the very call kapture-localization makes, so ``fast`` reproduces the
+reference's poses) or ``poselib`` (PoseLib's LO-RANSAC: P3P, MSAC scoring and local optimisation,
+then a Cauchy-loss refinement on the inliers as COLMAP's). RANSAC is most of the fast localizer's
+time; PoseLib's takes a quarter to a third of pycolmap's on the same correspondences, and its poses
+differ from pycolmap's nearly as much as pycolmap's own differ between two random draws. But on
+sparse maps it finds more poses: recall +0.007 on a paper-size slice sparsified to 5 %, up to
++0.018 at 2 % and +0.035 on tests/test_localize.py's sparse slice, beyond the 0.01 (and that test's
+0.03) by which ``fast`` should follow ``kapture``; so it is an option, not the default (see
+experiments/bench_localize.py and tests/test_poselib.py).
 
 ``dglmapsparse localize`` writes a *localized query kapture*: the queries, their estimated poses
 and, for ``fast``, ``reconstruction/observations.txt`` with each query's inlier 2D-3D matches (map
@@ -51,6 +60,12 @@ from .pairs import read_pairs, write_pairs
 logger = logging.getLogger(__name__)
 
 LOCALIZERS = ("fast", "kapture")
+RANSACS = ("pycolmap", "poselib")  # the fast localizer's PnP RANSAC; kapture's pipeline is pycolmap's
+# camera models PoseLib 2.0.5 implements (it silently treats any other name as an identity camera)
+POSELIB_MODELS = ("SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV", "OPENCV_FISHEYE", "FULL_OPENCV")
+# COLMAP's RANSAC succeeds with at least P3P's 3 inliers, and pycolmap returns no pose otherwise:
+# a PoseLib pose is accepted by the same rule
+MIN_INLIERS = 3
 
 
 @dataclass
@@ -61,8 +76,9 @@ class LocalizeConfig:
     min_num_trials: int = 1000
     max_num_trials: int = 100000
     confidence: float = 0.9999
-    max_scores: int = 2**25  # similarity entries per batched matmul: bounds memory (128 MB)
+    max_scores: int = 2**25  # similarities, and gathered descriptor entries, per matching batch (128 MB)
     workers: int = 0  # threads for RANSAC (0: one per core); fast localizer only
+    ransac: str = "pycolmap"  # fast localizer only: "pycolmap" (the reference's) or "poselib" (quicker)
 
 
 @dataclass
@@ -210,6 +226,71 @@ def _colmap_camera(sensor):
     )
 
 
+def _poselib_camera(sensor):
+    """The query camera as PoseLib's camera dict: COLMAP's model name and parameters, as kapture
+    gives them to pycolmap (PoseLib's models are COLMAP's, with the same parameter order)."""
+    from kapture.converter.colmap.cameras import CAMERA_MODEL_NAME_ID, get_colmap_camera
+
+    model_id, width, height, params, _ = get_colmap_camera(sensor)
+    model = CAMERA_MODEL_NAME_ID[model_id][0]
+    if model not in POSELIB_MODELS:
+        raise InputError(sensor, f"PoseLib has no {model} camera model: localize with --ransac pycolmap")
+    return {"model": model, "width": int(width), "height": int(height), "params": [float(v) for v in params]}
+
+
+def pycolmap_solver(conf: LocalizeConfig, sensors):
+    """solve(xy, xyz, sensor id) → (cam_from_world 3×4, inlier mask) or None: pycolmap's RANSAC PnP
+    and pose refinement, kapture_pycolmap_localize.py's call and options."""
+    import pycolmap
+
+    options = pycolmap.AbsolutePoseEstimationOptions()
+    for key in ("max_error", "min_inlier_ratio", "min_num_trials", "max_num_trials", "confidence"):
+        setattr(options.ransac, key, getattr(conf, key))
+    cameras = {s: _colmap_camera(sensors[s]) for s in sensors}
+
+    def solve(xy, xyz, sensor):
+        ret = pycolmap.absolute_pose_estimation(xy, xyz, cameras[sensor], options)
+        if ret is None or ret["num_inliers"] == 0:
+            return None
+        return ret["cam_from_world"].matrix(), np.asarray(ret["inliers"], dtype=bool)
+
+    return solve
+
+
+def poselib_solver(conf: LocalizeConfig, sensors):
+    """solve(xy, xyz, sensor id) → (cam_from_world 3×4, inlier mask) or None: PoseLib's LO-RANSAC on
+    the same problem as pycolmap's: the threshold in pixels (both divide it by the mean focal length
+    on undistorted points), min/max trials, confidence and COLMAP's dynamic-trials multiplier;
+    the pose is then refined on the inliers with COLMAP's Cauchy loss of scale 1 px (PoseLib's own
+    default is half the threshold). The inlier mask is RANSAC's, before refinement, as pycolmap's.
+    COLMAP's ``min_inlier_ratio`` has no PoseLib counterpart, and COLMAP's LO-RANSAC only checks
+    its range."""
+    import poselib
+
+    ransac_opt = {
+        "max_reproj_error": float(conf.max_error),
+        "min_iterations": int(conf.min_num_trials),
+        "max_iterations": int(conf.max_num_trials),
+        "success_prob": float(conf.confidence),
+        "dyn_num_trials_mult": 3.0,  # COLMAP's dyn_num_trials_multiplier
+    }
+    bundle_opt = {"loss_type": "CAUCHY", "loss_scale": 1.0}
+    cameras = {s: _poselib_camera(sensors[s]) for s in sensors}
+
+    def solve(xy, xyz, sensor):
+        pose, info = poselib.estimate_absolute_pose(xy, xyz, cameras[sensor], ransac_opt, bundle_opt)
+        mask = np.asarray(info["inliers"], dtype=bool)
+        mat = pose.Rt
+        if mask.sum() < MIN_INLIERS or not np.isfinite(mat).all():
+            return None
+        return mat, mask
+
+    return solve
+
+
+SOLVERS = {"poselib": poselib_solver, "pycolmap": pycolmap_solver}
+
+
 def _stack(counts):
     start = np.zeros(len(counts) + 1, dtype=np.int64)
     np.cumsum(counts, out=start[1:])
@@ -220,10 +301,14 @@ def mutual_matches(q_desc, q_start, m_desc, m_start, pair_q, pair_m, max_scores)
     """Mutual nearest neighbours (dot product) for every (query, map image) pair, batched.
 
     Returns (pair index, query keypoint, map row) of every mutual match. Pairs are sorted by size
-    so that each padded batch wastes little; a batch holds at most ``max_scores`` similarities.
+    so that each padded batch wastes little; a batch holds at most ``max_scores`` similarities, and
+    at most as many gathered descriptor entries: with the few keypoints per image of a sparse map,
+    the query descriptors gathered for a batch outgrow its similarities (2.4 GB for a paper-size
+    slice sparsified to 2 %, when only similarities were bounded).
     """
     import torch
 
+    dim = q_desc.shape[1]
     q_desc, m_desc = torch.from_numpy(q_desc), torch.from_numpy(m_desc)
     nq, nm = q_start[pair_q + 1] - q_start[pair_q], m_start[pair_m + 1] - m_start[pair_m]
     order = np.lexsort((nq, nm))
@@ -231,8 +316,11 @@ def mutual_matches(q_desc, q_start, m_desc, m_start, pair_q, pair_m, max_scores)
     lo = 0
     while lo < len(order):
         hi, max_q = lo + 1, nq[order[lo]]
-        while hi < len(order) and (hi + 1 - lo) * max(max_q, nq[order[hi]]) * nm[order[hi]] <= max_scores:
-            max_q = max(max_q, nq[order[hi]])
+        while hi < len(order):
+            lq, lm = max(max_q, nq[order[hi]]), nm[order[hi]]
+            if (hi + 1 - lo) * max(lq * lm, (lq + lm) * dim) > max_scores:
+                break
+            max_q = lq
             hi += 1
         batch = order[lo:hi]
         lq, lm = int(nq[batch].max()), int(nm[batch].max())
@@ -278,11 +366,20 @@ def first_unique(*keys):
     return accepted
 
 
-def localize_fast(m: MapIndex, q: Queries, pairs, conf: LocalizeConfig) -> Localization:
-    import pycolmap
-    import quaternion
+@dataclass
+class Correspondences:
+    """The fast localizer's deduplicated 2D-3D correspondences, sorted by query: query ``i``'s are
+    rows ``bounds[i]:bounds[i + 1]`` (its keypoint index ``keypoint`` into ``xy[i]``, map point
+    ``point``)."""
 
-    t0 = time.time()
+    query: np.ndarray
+    keypoint: np.ndarray
+    point: np.ndarray
+    bounds: np.ndarray
+    xy: list  # per query, its keypoints' pixel coordinates
+
+
+def correspondences(m: MapIndex, q: Queries, pairs, conf: LocalizeConfig) -> Correspondences:
     map_index = {n: i for i, n in enumerate(m.names)}
     pair_q, pair_m, rank = [], [], []
     for qi, name in enumerate(q.names):
@@ -298,9 +395,10 @@ def localize_fast(m: MapIndex, q: Queries, pairs, conf: LocalizeConfig) -> Local
     has_data = (m_start[pair_m_local + 1] > m_start[pair_m_local]) & (q_start[pair_q + 1] > q_start[pair_q])
     pair_q, pair_m, pair_m_local, rank = pair_q[has_data], pair_m[has_data], pair_m_local[has_data], rank[has_data]
 
-    matches = mutual_matches(
-        np.concatenate(q_desc), q_start, np.concatenate(m_desc), m_start, pair_q, pair_m_local, conf.max_scores
-    )
+    # rebinding drops the per-image arrays while matching runs: a paper-size slice's 700 query
+    # images hold 1.3 GB of descriptors, which would otherwise be held twice
+    q_desc, m_desc = np.concatenate(q_desc), np.concatenate(m_desc)
+    matches = mutual_matches(q_desc, q_start, m_desc, m_start, pair_q, pair_m_local, conf.max_scores)
     pair, kp, row = matches[:, 0], matches[:, 1], matches[:, 2]
     point = np.concatenate(m_point)[row]
     seen = point >= 0  # a match to a keypoint observing no point gives no 2D-3D correspondence
@@ -314,36 +412,72 @@ def localize_fast(m: MapIndex, q: Queries, pairs, conf: LocalizeConfig) -> Local
     base = np.int64(max(len(m.points_xyz), int(q_start[-1])) + 1)
     keep = first_unique(query * base + kp, query * base + point)
     query, kp, point = query[keep], kp[keep], point[keep]
-
     bounds = np.searchsorted(query, np.arange(len(q.names) + 1))
-    options = pycolmap.AbsolutePoseEstimationOptions()
-    for key in ("max_error", "min_inlier_ratio", "min_num_trials", "max_num_trials", "confidence"):
-        setattr(options.ransac, key, getattr(conf, key))
-    cameras = {s: _colmap_camera(q.kd.sensors[s]) for s in set(q.sensors)}
+    return Correspondences(query, kp, point, bounds, q_xy)
+
+
+def solver(conf: LocalizeConfig, q: Queries):
+    if conf.ransac not in SOLVERS:
+        raise InputError(conf.ransac, f"unknown RANSAC; choose from {RANSACS}")
+    return SOLVERS[conf.ransac](conf, {s: q.kd.sensors[s] for s in set(q.sensors)})
+
+
+def estimate_poses(c: Correspondences, m: MapIndex, q: Queries, conf: LocalizeConfig, solve=None):
+    """Each query's RANSAC PnP with ``conf.ransac``, over threads: [(cam_from_world, inlier mask) or None]."""
+    solve = solve or solver(conf, q)
 
     def pnp(i):
-        lo, hi = bounds[i], bounds[i + 1]
+        lo, hi = c.bounds[i], c.bounds[i + 1]
         if hi == lo:
             return None
-        return pycolmap.absolute_pose_estimation(
-            q_xy[i][kp[lo:hi]], m.points_xyz[point[lo:hi]], cameras[q.sensors[i]], options
-        )
+        return solve(c.xy[i][c.keypoint[lo:hi]], m.points_xyz[c.point[lo:hi]], q.sensors[i])
 
-    # RANSAC is most of the time; pycolmap releases the GIL, and each query's result is the same
-    # as in a serial loop (COLMAP seeds its RANSAC per call)
+    # RANSAC is most of the time; pycolmap and PoseLib both release the GIL, and each query's result
+    # is the same as in a serial loop (both seed their RANSAC per call)
     with ThreadPoolExecutor(conf.workers or os.cpu_count()) as pool:
-        results = list(pool.map(pnp, range(len(q.names))))
-    poses, n_matches, n_inliers, inlier_mask = {}, {}, {}, np.zeros(len(query), dtype=bool)
+        return list(pool.map(pnp, range(len(q.names))))
+
+
+def localize_fast(m: MapIndex, q: Queries, pairs, conf: LocalizeConfig) -> Localization:
+    import quaternion
+
+    t0 = time.time()
+    solve = solver(conf, q)  # before matching: a camera PoseLib lacks is an error, found at once
+    c = correspondences(m, q, pairs, conf)
+    t1 = time.time()
+    results = estimate_poses(c, m, q, conf, solve)
+    poses, n_matches, n_inliers = {}, {}, {}
+    inlier_mask = np.zeros(len(c.query), dtype=bool)
     for i, (name, ret) in enumerate(zip(q.names, results)):
-        n_matches[name], n_inliers[name] = int(bounds[i + 1] - bounds[i]), 0
-        if ret is None or ret["num_inliers"] == 0:
+        lo, hi = c.bounds[i], c.bounds[i + 1]
+        n_matches[name], n_inliers[name] = int(hi - lo), 0
+        if ret is None:
             continue
-        mat = ret["cam_from_world"].matrix()
+        mat, mask = ret
         poses[name] = kapture.PoseTransform(quaternion.from_rotation_matrix(mat[:3, :3]), mat[:3, 3])
-        n_inliers[name] = int(ret["num_inliers"])
-        inlier_mask[bounds[i] : bounds[i + 1]] = np.asarray(ret["inliers"], dtype=bool)
-    inliers = {"query": query[inlier_mask], "keypoint": kp[inlier_mask], "point": point[inlier_mask]}
-    return Localization(list(q.names), poses, n_matches, n_inliers, inliers, time.time() - t0)
+        n_inliers[name] = int(mask.sum())
+        inlier_mask[lo:hi] = mask
+    inliers = {"query": c.query[inlier_mask], "keypoint": c.keypoint[inlier_mask], "point": c.point[inlier_mask]}
+    info = {"ransac": conf.ransac, "ransac_seconds": time.time() - t1}
+    return Localization(list(q.names), poses, n_matches, n_inliers, inliers, time.time() - t0, info)
+
+
+def poses_agree(a, b, names, max_position=0.05, max_rotation_deg=0.5):
+    """{name: bool}: both poses (world-to-camera kapture.PoseTransform, from ``a`` and ``b``) have
+    camera centres within ``max_position`` metres and rotations within ``max_rotation_deg``, or
+    neither dict holds the query (both unlocalized)."""
+    import quaternion
+
+    agree = {}
+    for name in names:
+        pa, pb = a.get(name), b.get(name)
+        if pa is None or pb is None:
+            agree[name] = pa is None and pb is None
+            continue
+        centre = np.linalg.norm(pa.inverse().t.ravel() - pb.inverse().t.ravel())
+        angle = np.degrees(quaternion.rotation_intrinsic_distance(pa.r, pb.r))
+        agree[name] = bool(centre <= max_position and angle <= max_rotation_deg)
+    return agree
 
 
 def localize_kapture(map_dir, q: Queries, pairs, work, conf: LocalizeConfig, map_with_features) -> Localization:
@@ -437,7 +571,8 @@ def main(
         )
         shutil.rmtree(tmp / "work", ignore_errors=True)
         write_localized(tmp, loc, q)
-    print(f"{out}: {len(loc.poses)}/{len(loc.names)} queries localized ({localizer}, {loc.seconds:.1f} s)")
+    how = localizer if localizer == "kapture" else f"{localizer}, {loc.info['ransac']} RANSAC"
+    print(f"{out}: {len(loc.poses)}/{len(loc.names)} queries localized ({how}, {loc.seconds:.1f} s)")
     return loc
 
 
@@ -456,6 +591,11 @@ def add_localizer_arguments(parser: argparse.ArgumentParser):
         default=LocalizeConfig.max_num_trials,
         help="RANSAC trials at most (kapture's default)",
     )
+    parser.add_argument(
+        "--ransac",
+        choices=RANSACS,
+        help=f"the fast localizer's RANSAC PnP (default {LocalizeConfig.ransac}); kapture's runs pycolmap's",
+    )
 
 
 def add_arguments(parser: argparse.ArgumentParser):
@@ -466,7 +606,12 @@ def add_arguments(parser: argparse.ArgumentParser):
 def config(args):
     if args.max_error <= 0 or args.max_trials < LocalizeConfig.min_num_trials:
         raise InputError("--max-error/--max-trials", f"need > 0 px and >= {LocalizeConfig.min_num_trials} trials")
-    return LocalizeConfig(max_error=args.max_error, max_num_trials=args.max_trials)
+    # kapture_pycolmap_localize.py has no other RANSAC: say so rather than quietly run pycolmap's
+    if args.localizer == "kapture" and args.ransac not in (None, "pycolmap"):
+        raise InputError(f"--ransac {args.ransac}", "the kapture localizer runs pycolmap's RANSAC only")
+    return LocalizeConfig(
+        max_error=args.max_error, max_num_trials=args.max_trials, ransac=args.ransac or LocalizeConfig.ransac
+    )
 
 
 def run(args):

@@ -171,15 +171,16 @@ def stage_export(d, scale, conf):
     return dict(seconds=time.perf_counter() - t, n_points=n)
 
 
-def stage_localize(d, scale, conf, localizer="fast"):
+def stage_localize(d, scale, conf, localizer="fast", ransac="pycolmap"):
     from dglmapsparse import evaluate
+    from dglmapsparse.localize import LocalizeConfig
 
     s = d / "world" / "slice0"
-    out = d / f"eval-{localizer}"
+    out = d / f"eval-{localizer}-{ransac}"
     shutil.rmtree(out, ignore_errors=True)
     t = time.perf_counter()
     rec = evaluate.main(d / "sparse", s / "query", s / "pairs_query_map.txt", out, localizer,
-                        sensors=[conf.test_camera])  # fmt: skip
+                        conf=LocalizeConfig(ransac=ransac), sensors=[conf.test_camera])  # fmt: skip
     return dict(seconds=time.perf_counter() - t, recall=rec["recall"], n_queries=rec["n_queries"],
                 n_localized=rec["n_localized"], n_kpts=rec["n_kpts"])  # fmt: skip
 
@@ -191,6 +192,8 @@ def run_stage(name, d, scale, conf):
         return stage_ilp(d, scale, conf, solver, int(k))
     if base == "localize-kapture":
         return stage_localize(d, scale, conf, "kapture")
+    if base == "localize-poselib":
+        return stage_localize(d, scale, conf, "fast", "poselib")
     return globals()[f"stage_{base}"](d, scale, conf)
 
 
@@ -201,7 +204,7 @@ def stage_names(conf, reference, exact):
     names = ["synth", "graph", "epoch", "score"]
     solvers = [s for s in conf.solvers if exact or s == "lp-round"]
     names += [f"ilp:{s}@{k}" for k in range(len(conf.budgets)) for s in solvers]
-    names += ["export", "localize"] + (["localize-kapture"] if reference else [])
+    names += ["export", "localize", "localize-poselib"] + (["localize-kapture"] if reference else [])
     return names
 
 
@@ -259,7 +262,8 @@ ROWS = [  # (label, stage, key of the time)
     ("one training epoch (all map images)", "epoch", "seconds"),
     ("whole-map scoring, warm (cold)", "score", "seconds"),
     ("sparsified export (`sparsify`)", "export", "seconds"),
-    ("evaluation, fast localizer", "localize", "seconds"),
+    ("evaluation, fast localizer (pycolmap RANSAC, the default)", "localize", "seconds"),
+    ("evaluation, fast localizer with `--ransac poselib`", "localize-poselib", "seconds"),
     ("evaluation, kapture-localization's scripts", "localize-kapture", "seconds"),
 ]
 
@@ -309,8 +313,12 @@ def markdown(by_scale, conf, machine):
             elif stage.startswith("localize"):
                 rec = " / ".join(f"{v:.3f}" for v in x["recall"].values())
                 note = f"{x['n_queries']} queries, {x['n_kpts']:,} kpts, recall {rec}"
-                if stage == "localize-kapture" and "localize" in r:
-                    note += f"; fast is {x['seconds'] / r['localize']['seconds']:.1f}× quicker"
+                if stage == "localize-kapture":
+                    for other in ("localize", "localize-poselib"):
+                        if other in r:
+                            ratio = x["seconds"] / r[other]["seconds"]
+                            diff = max(abs(r[other]["recall"][k] - v) for k, v in x["recall"].items())
+                            note += f"; `{other}` {ratio:.1f}× quicker, recall within {diff:.3f}"
             elif stage == "epoch":
                 note = f"{x['steps']} steps of {x['images_per_step']} images"
             lines.append(f"| {label} | {fmt_s(row_seconds(r, stage, key))} | {x['peak_gb']:.2f} GB | {note} |")
