@@ -249,6 +249,8 @@ def run_scale(out, scale, conf, reference, fresh, exact):
         limit = conf.time_limit * conf.hard_limit_factor + 30 if name.startswith("ilp:") else None
         r, peak = child(name, d, scale, conf, d / f"{path.stem}.log", limit)
         r["peak_gb"] = peak
+        if name.startswith("ilp:"):
+            r.setdefault("n_desired", ilp_budget(conf, scale, int(name.rsplit("@", 1)[1])))
         path.write_text(json.dumps(r, indent=1) + "\n")
         results[name] = r
         print(f"[scale {scale:g}] {name}: {r['seconds']:.2f} s, peak {peak:.2f} GB", flush=True)
@@ -281,7 +283,8 @@ def slopes(by_scale):
     out = {}
     names = [(label, stage, key) for label, stage, key in ROWS] + [
         (f"ILP(map) {name[4:]}", name, "seconds")
-        for name in sorted({n for r in by_scale.values() for n in r if n.startswith("ilp:")})
+        # the exact solvers stop at their time limit at this size: their time is the limit's
+        for name in sorted({n for r in by_scale.values() for n in r if n.startswith("ilp:lp-round")})
     ]
     for label, stage, key in names:
         pts = [(kpts[s], row_seconds(r, stage, key)) for s, r in by_scale.items() if row_seconds(r, stage, key)]
