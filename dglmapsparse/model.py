@@ -214,10 +214,11 @@ def score_points(model, desc_sum, knn):
     return torch.sigmoid_(f_knn).squeeze(-1).numpy()
 
 
-def score_map(model, g, inputs=None):
-    """Every point's score in one pass (numpy float32, in point order); ``inputs``: the map's
-    ``scoring_inputs`` if already at hand (a graph folder keeps them)."""
-    inputs = inputs or scoring_inputs(g)
+def score_map(model, g):
+    """Every point's score in one pass (numpy float32, in point order), through ``score_points``
+    (``forward`` when the kNN relation has no fixed in-degree). A graph folder keeps the inputs:
+    ``graph.load_scoring_inputs`` and ``score.score_inputs`` skip building them again."""
+    inputs = scoring_inputs(g)
     if inputs["knn"] is None:
         return score_map_dgl(model, g)
     return score_points(model, inputs["desc_sum"], inputs["knn"])

@@ -33,7 +33,7 @@ from .graph import load_graph, load_meta, load_scoring_inputs
 from .io_utils import InputError, atomic_file
 from .labels import load_labels
 from .losses import LossConfig, to_torch_sparse, total_loss, training_area
-from .model import ModelConfig, blocks_input, build, score_points, scored_points
+from .model import ModelConfig, blocks_input, build, scored_points
 
 logger = logging.getLogger(__name__)
 
@@ -131,9 +131,10 @@ class Validation:
 def validate(model, inputs, val: Validation, conf: TrainConfig, seed):
     """Recall of the validation queries on the validation map sparsified by the model's scores."""
     from . import evaluate, sparsify
+    from .score import score_inputs
     from .select_points import gnn_selection
 
-    scores = score_points(model, inputs["desc_sum"], inputs["knn"])
+    scores = score_inputs(model, inputs)
     sel = gnn_selection(scores, min(conf.val_budget, len(scores)), seed)
     # the stages' own one-line reports would break the progress output
     with tempfile.TemporaryDirectory(prefix="dglmapsparse-val-") as tmp, contextlib.redirect_stdout(io.StringIO()):
