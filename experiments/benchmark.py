@@ -48,14 +48,6 @@ class BenchConfig:
     method: str = "gat-sum"
 
 
-TARGETS = {  # the issue's, at size 1: seconds, GB
-    "load+graph": (10.0, 6.0),
-    "epoch": (120.0, None),
-    "score": (1.0, 3.0),
-    "export": (20.0, None),
-}
-
-
 def peak_gb(rusage):
     return rusage.ru_maxrss / 2**20  # KB on Linux
 
