@@ -2,9 +2,10 @@
 
 import argparse
 import logging
+import signal
 import sys
 
-from .io_utils import InputError
+from .io_utils import InputError, Terminated, sigterm_as_interrupt
 
 # name -> (module, help); modules expose add_arguments(parser) and run(args)
 COMMANDS = {
@@ -45,6 +46,11 @@ def main(argv=None):
     logging.basicConfig(
         level=logging.INFO if args.verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s"
     )
+    with sigterm_as_interrupt():
+        return _run(args)
+
+
+def _run(args):
     try:
         args.run(args)
     except InputError as e:
@@ -53,6 +59,12 @@ def main(argv=None):
     except RuntimeError as e:
         print(f"dglmapsparse {args.command}: failed: {e}", file=sys.stderr)
         return 1
+    except KeyboardInterrupt as e:
+        name = "SIGTERM" if isinstance(e, Terminated) else "SIGINT"
+        kept = ("the finished epochs' checkpoints are kept: rerun with --resume" if args.command == "train"
+                else "no partial output was kept")  # fmt: skip
+        print(f"dglmapsparse {args.command}: interrupted by {name}; {kept}", file=sys.stderr)
+        return 128 + (signal.SIGTERM if isinstance(e, Terminated) else signal.SIGINT)
     return 0
 
 

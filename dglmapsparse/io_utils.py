@@ -19,6 +19,35 @@ class InputError(Exception):
 MARKER = ".dglmapsparse-output"
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised like SIGINT's KeyboardInterrupt so that every ``atomic_dir`` / ``atomic_file``
+    on the stack removes its temporary output (Python's default SIGTERM exits without unwinding)."""
+
+
+def _raise_terminated(signum, frame):
+    raise Terminated()
+
+
+@contextlib.contextmanager
+def sigterm_as_interrupt():
+    """For the block, SIGTERM raises ``Terminated`` (a KeyboardInterrupt) in the main thread."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    # pycolmap's import installs glog's failure handler for SIGTERM (a stack dump, then death):
+    # import it first, so that ours is the one installed
+    import pycolmap  # noqa: F401
+
+    previous = signal.signal(signal.SIGTERM, _raise_terminated)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, signal.SIG_DFL if previous is None else previous)
+
+
 @contextlib.contextmanager
 def atomic_dir(out):
     """Yield a temporary folder beside ``out``; move it into place only if the block succeeds.
@@ -33,6 +62,7 @@ def atomic_dir(out):
         raise InputError(out, "exists and was not written by dglmapsparse: remove it or choose another output")
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+    tmp.chmod(0o777 & ~_umask())  # mkdtemp's 0700 would make our outputs private
     try:
         yield tmp
         (tmp / MARKER).write_text("written by dglmapsparse; safe to replace\n")
@@ -48,6 +78,12 @@ def atomic_dir(out):
         raise
 
 
+def _umask():
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
 @contextlib.contextmanager
 def atomic_file(path):
     """Yield a temporary path beside ``path``; rename it to ``path`` only if the block succeeds."""
@@ -56,6 +92,7 @@ def atomic_file(path):
         raise InputError(path, "is a folder, expected a file name")
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.tmp-", dir=path.parent)
+    os.fchmod(fd, 0o666 & ~_umask())  # mkstemp's 0600 would make our outputs private
     os.close(fd)
     try:
         yield Path(tmp)
@@ -63,6 +100,71 @@ def atomic_file(path):
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def finite_or_none(value):
+    """``value`` with every NaN or infinite float (a solver's -inf bound, an infinite gap) made
+    None, and numpy scalars made Python ones: JSON has no NaN or Infinity, and Python's json
+    writes them anyway, as tokens other readers refuse."""
+    import math
+
+    import numpy as np
+
+    if isinstance(value, dict):
+        return {k: finite_or_none(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [finite_or_none(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return finite_or_none(value.tolist())
+    if isinstance(value, (bool, np.bool_)):
+        return bool(value)
+    if isinstance(value, (int, np.integer)):
+        return int(value)
+    if isinstance(value, (float, np.floating)):
+        return float(value) if math.isfinite(value) else None
+    return value
+
+
+def to_json(doc, **kwargs):
+    """Strict JSON text of ``doc``: non-finite floats become null (see finite_or_none)."""
+    import json
+
+    return json.dumps(finite_or_none(doc), allow_nan=False, **kwargs)
+
+
+def map_fingerprint(points_xyz):
+    """A short hash of a map's point positions, in id order: what selections, labels and scores
+    record so that one made for another map (even of the same size) is refused."""
+    import hashlib
+
+    import numpy as np
+
+    xyz = np.ascontiguousarray(np.asarray(points_xyz, dtype=np.float64)[:, :3])
+    return hashlib.sha256(xyz.tobytes()).hexdigest()[:16]
+
+
+@contextlib.contextmanager
+def run_lock(folder, what="run folder"):
+    """Hold an exclusive lock on ``folder`` (created if needed) for the block: a second run on the
+    same folder is refused at once instead of interleaving its writes with the first's. The
+    lock is the kernel's (flock), so a killed run never leaves a stale one."""
+    import fcntl
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    fd = os.open(folder / ".lock", os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(fd, 64, 0).decode(errors="replace").strip()
+            by = f" (pid {holder})" if holder else ""
+            raise InputError(folder, f"another run is using this {what}{by}: wait for it to end or choose another")
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, str(os.getpid()).encode(), 0)
+        yield folder
+    finally:
+        os.close(fd)  # releases the lock
 
 
 def script_path(name):

@@ -33,11 +33,13 @@ logger = logging.getLogger(__name__)
 SOLVERS = ("cbc", "highs", "lp-round")
 
 
-class NoSolution(InputError):
-    """The solver stopped (time limit) without any feasible selection."""
+class NoSolution(RuntimeError):
+    """The solver stopped (time limit) without any feasible selection: not bad input (the same
+    problem may solve with more time), so the CLI exits 1 ("failed"), not 2 ("error")."""
 
     def __init__(self, problem, build_seconds, solve_seconds):
-        super().__init__("--time-limit", problem + "; try --solver lp-round")
+        super().__init__(problem + "; give it more --time-limit or try --solver lp-round")
+        self.problem = problem
         self.build_seconds, self.solve_seconds = build_seconds, solve_seconds
 
 
@@ -79,8 +81,20 @@ def visibility_matrix(image, point, n_images, n_points):
     return a
 
 
+def binarized(a):
+    """``a`` as a binary float CSR matrix: duplicates summed, then every nonzero made 1."""
+    a = sp.csr_matrix(a, dtype=np.float64, copy=True)
+    if not np.isfinite(a.data).all() or (a.data < 0).any():
+        raise InputError("visibility", "holds a negative, NaN or infinite entry: expected 0/1 (or counts)")
+    a.sum_duplicates()
+    a.eliminate_zeros()
+    a.data[:] = 1.0
+    return a
+
+
 def objective(a, x_points, conf: KCoverConfig):
     """qᵀx + λ·Σ max(0, b − A x) of a selection, over the images that see some point."""
+    a = binarized(a)
     c = np.asarray(a.sum(axis=0)).ravel()
     q = c.max() - c
     x = np.zeros(a.shape[1])
@@ -107,9 +121,10 @@ def _check(a, n_desired, conf):
 
 
 def solve(a, n_desired, conf: KCoverConfig = None) -> KCoverResult:
-    """Select ``n_desired`` points of the binary visibility matrix ``a`` (images × points)."""
+    """Select ``n_desired`` points of the visibility matrix ``a`` (images × points): any nonzero
+    entry means "the image sees the point" (a count matrix is binarized, as c counts images)."""
     conf = conf or KCoverConfig()
-    a = sp.csr_matrix(a, dtype=np.float64)
+    a = binarized(a)
     _check(a, n_desired, conf)
     seen = np.diff(a.indptr) > 0
     dropped = int((~seen).sum())

@@ -88,7 +88,8 @@ def test_time_limit_keeps_the_incumbent_or_says_there_is_none():
     conf = kcover.KCoverConfig(b=30, slack_weight=1000.0, solver="highs", time_limit=0.05)
     try:
         res = kcover.solve(a, 1000, conf)
-    except InputError as e:
+    except kcover.NoSolution as e:  # not an InputError: the CLI says "failed", exit 1
+        assert not isinstance(e, InputError)
         assert "found no feasible selection in 0.05 s" in str(e) and "lp-round" in str(e)
     else:
         assert res.status == "time limit" and len(res.points) == 1000 and res.gap > 0
@@ -149,3 +150,37 @@ def test_bad_select_inputs(tiny_graph, tmp_path):
     result = run_cli("select", "--graph", tmp_path, "--method", "random", "--n-desired", 3, "--out", tmp_path / "x")
     assert result.returncode == 2 and "not a graph folder" in result.stderr
     assert not (tmp_path / "s.json").exists()
+
+
+def test_a_count_matrix_is_binarized():
+    """c counts the images that see a point: a matrix of observation counts (a point seen twice
+    in one image) gives the selection and objective of its 0/1 pattern; negative entries are refused."""
+    rng = np.random.default_rng(5)
+    binary = sp.csr_matrix((rng.random((30, 400)) < 0.1).astype(float))
+    counts = binary.multiply(rng.integers(1, 6, size=binary.shape)).tocsr()
+    assert counts.max() > 1
+    conf = kcover.KCoverConfig(b=4, slack_weight=100.0, solver="highs", time_limit=60)
+    ref = kcover.solve(binary, 60, conf)
+    res = kcover.solve(counts, 60, conf)
+    assert np.array_equal(res.points, ref.points) and res.objective == ref.objective
+    assert kcover.objective(counts, ref.points, conf) == ref.objective
+    # duplicate (image, point) entries of a COO matrix are summed by scipy: still one image
+    coo = sp.coo_matrix((np.ones(2), ([0, 0], [3, 3])), shape=(2, 5))
+    assert kcover.binarized(coo).toarray()[0, 3] == 1.0
+    with pytest.raises(InputError, match="negative, NaN or infinite"):
+        kcover.solve(sp.csr_matrix(-binary.toarray()), 60, conf)
+
+
+def test_select_without_incumbent_fails_with_exit_code_1(tiny_graph, tmp_path, monkeypatch):
+    """A time-out without a feasible selection is a failure (exit 1), not an input error (2)."""
+    from dglmapsparse import cli
+
+    def no_solution(a, q, n_desired, conf):
+        raise kcover.NoSolution(f"CBC found no feasible selection in {conf.time_limit:g} s", 0.0, 0.0)
+
+    monkeypatch.setattr(kcover, "_solve_cbc", no_solution)
+    out = tmp_path / "s.json"
+    code = cli.main(
+        ["select", "--method", "ilp-map", "--graph", str(tiny_graph), "--n-desired", "50", "--out", str(out)]
+    )
+    assert code == 1 and not out.exists()
