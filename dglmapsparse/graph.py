@@ -24,7 +24,7 @@ from typing import Dict, Optional
 
 import numpy as np
 
-from .io_utils import InputError, atomic_dir, save_npy
+from .io_utils import InputError, atomic_dir, map_fingerprint, save_npy, to_json
 
 logger = logging.getLogger(__name__)
 
@@ -129,6 +129,11 @@ def build_graph(kmap, queries: Optional[Dict[str, object]] = None, conf: Optiona
     meta = {
         "format": GRAPH_FORMAT,
         "map": kmap.path,
+        # selections, labels and scores record it: one made for another map is refused
+        "map_fingerprint": map_fingerprint(kmap.points_xyz),
+        "n_points": n_p,
+        "n_keypoints": n_k,
+        "n_images": n_m,
         "k": conf.k,
         "keypoints_type": kmap.keypoints_type,
         "descriptors_type": kmap.descriptors_type,
@@ -175,7 +180,7 @@ def save_graph(out, g, meta, query_arrays=None):
                 save_npy(tmp / SCORING_FILES[key], value.numpy())
         for name, arrays in (query_arrays or {}).items():
             np.savez(tmp / f"queries_{name}.npz", **arrays)
-        (tmp / META_FILE).write_text(json.dumps(meta, indent=1))
+        (tmp / META_FILE).write_text(to_json(meta, indent=1))
 
 
 def load_meta(graph_dir):
@@ -183,8 +188,12 @@ def load_meta(graph_dir):
     graph_dir = Path(graph_dir)
     if not all((graph_dir / f).is_file() for f in (GRAPH_FILE, META_FILE, DESC_FILE)):
         raise InputError(graph_dir, f"not a graph folder (needs {GRAPH_FILE}, {DESC_FILE} and {META_FILE})")
-    meta = json.loads((graph_dir / META_FILE).read_text())
-    if meta.get("format") != GRAPH_FORMAT:
+    try:
+        meta = json.loads((graph_dir / META_FILE).read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise InputError(graph_dir / META_FILE, f"not JSON ({e})") from e
+    if not isinstance(meta, dict) or meta.get("format") != GRAPH_FORMAT:
+        meta = meta if isinstance(meta, dict) else {}
         raise InputError(graph_dir, f"a graph of format {meta.get('format')!r}, not {GRAPH_FORMAT!r}: rebuild it")
     return meta
 
@@ -196,28 +205,52 @@ def load_graph(graph_dir):
 
     graph_dir = Path(graph_dir)
     meta = load_meta(graph_dir)
-    graphs, _ = dgl.load_graphs(str(graph_dir / GRAPH_FILE))
-    g = graphs[0]
-    desc = np.load(graph_dir / DESC_FILE)
-    if desc.shape[0] != g.num_nodes("keypoint"):
-        raise InputError(graph_dir / DESC_FILE, f"{desc.shape[0]} descriptors for {g.num_nodes('keypoint')} keypoints")
+    try:
+        graphs, _ = dgl.load_graphs(str(graph_dir / GRAPH_FILE))
+        g = graphs[0]
+    except Exception as e:  # DGL raises its own DGLError (or worse) on a damaged file
+        raise InputError(graph_dir / GRAPH_FILE, f"unreadable ({type(e).__name__}): rebuild the graph") from e
+    sizes = {nt: meta.get(f"n_{nt}s") for nt in ("point", "keypoint", "image")}
+    for nt, n in sizes.items():
+        if n is not None and g.num_nodes(nt) != n:
+            raise InputError(graph_dir / GRAPH_FILE, f"{g.num_nodes(nt)} {nt} nodes, but {META_FILE} says {n}")
+    desc = load_array(graph_dir / DESC_FILE, rows=g.num_nodes("keypoint"), what="descriptors", ndim=2)
     g.nodes["keypoint"].data["desc"] = torch.from_numpy(desc)
     return g, meta
+
+
+def load_array(path, rows=None, what="rows", ndim=None):
+    """np.load of a graph folder's array, checked: readable, ``rows`` long, finite."""
+    try:
+        a = np.load(path)
+    except Exception as e:  # truncated, not .npy, a pickle
+        raise InputError(path, f"unreadable ({type(e).__name__}: {e}): rebuild the graph") from e
+    if not isinstance(a, np.ndarray) or (ndim is not None and a.ndim != ndim):
+        raise InputError(path, f"expected a {ndim}-D array")
+    if rows is not None and a.shape[0] != rows:
+        raise InputError(path, f"{a.shape[0]} {what}, expected {rows}: rebuild the graph")
+    if a.dtype.kind == "f" and not np.isfinite(a).all():
+        raise InputError(path, "holds NaN or infinite values")
+    return a
 
 
 def load_scoring_inputs(graph_dir):
     """The map's ``model.scoring_inputs`` as saved with its graph: all whole-map scoring reads."""
     import torch
 
-    load_meta(graph_dir)
+    meta = load_meta(graph_dir)
     path = Path(graph_dir) / SCORING_FILES["desc_sum"]
     if not path.is_file():
         raise InputError(graph_dir, f"not a graph folder (needs {path.name})")
     knn = Path(graph_dir) / SCORING_FILES["knn"]
-    return {
-        "desc_sum": torch.from_numpy(np.load(path)),
-        "knn": torch.from_numpy(np.load(knn)) if knn.is_file() else None,
-    }
+    desc_sum = load_array(path, rows=meta.get("n_points"), what="points", ndim=2)
+    table = None
+    if knn.is_file():
+        table = load_array(knn, rows=len(desc_sum), what="points", ndim=2)
+        if table.shape[1] != meta["k"] + 1 or table.dtype.kind not in "iu" or (table.size and (
+                table.min() < 0 or table.max() >= len(desc_sum))):  # fmt: skip
+            raise InputError(knn, f"not a kNN table of {len(desc_sum)} points and k+1 = {meta['k'] + 1} columns")
+    return {"desc_sum": torch.from_numpy(desc_sum), "knn": None if table is None else torch.from_numpy(table)}
 
 
 def load_query_arrays(graph_dir, name):

@@ -6,13 +6,12 @@ ILP's parameters, status, objective and gap); the graph's own files are not touc
 """
 
 import argparse
-import json
 from pathlib import Path
 
 import numpy as np
 
-from .graph import load_graph
-from .io_utils import InputError, atomic_file
+from .graph import load_graph, load_meta
+from .io_utils import InputError, atomic_file, to_json
 from .kcover import KCoverConfig
 from .select_points import add_kcover_arguments, kcover_config, query_visibility, solve_kcover
 
@@ -31,10 +30,19 @@ def main(graph_dir, queries="train", n_desired=500, conf=None):
     base = f"labels_{queries}"
     with atomic_file(f"{graph_dir}/{base}.npz") as tmp:
         with open(tmp, "wb") as f:
-            np.savez(f, label=label)
+            np.savez(f, label=label, map_fingerprint=np.array(meta.get("map_fingerprint", "")))
     with atomic_file(f"{graph_dir}/{base}.json") as tmp:
         tmp.write_text(
-            json.dumps(dict(queries=queries, n_desired=n_desired, n_map_points=n_p, **info), indent=1) + "\n"
+            to_json(
+                dict(
+                    queries=queries,
+                    n_desired=n_desired,
+                    n_map_points=n_p,
+                    map_fingerprint=meta.get("map_fingerprint"),
+                    **info,
+                ),
+                indent=1,
+            )  # fmt: skip + "\n"
         )
     print(f"{graph_dir}/{base}.npz: {int(label.sum())} of {n_p} points labelled 1, gap {info['gap']:.2%}")
     return label, info
@@ -44,8 +52,19 @@ def load_labels(graph_dir, queries="train"):
     path = Path(graph_dir) / f"labels_{queries}.npz"
     if not path.is_file():
         raise InputError(path, "no labels: run `dglmapsparse label`")
-    with np.load(path) as z:
-        return z["label"]
+    try:
+        with np.load(path) as z:
+            label, fingerprint = z["label"], str(z["map_fingerprint"]) if "map_fingerprint" in z.files else ""
+    except Exception as e:  # truncated, not an npz, no "label"
+        raise InputError(path, f"not a labels file ({type(e).__name__}): run `dglmapsparse label` again") from e
+    meta = load_meta(graph_dir)
+    if label.ndim != 1 or (meta.get("n_points") is not None and len(label) != meta["n_points"]):
+        raise InputError(path, f"labels {label.shape} points, but the graph has {meta.get('n_points')}")
+    if fingerprint and meta.get("map_fingerprint") and fingerprint != meta["map_fingerprint"]:
+        raise InputError(path, "labels another map's points (its map fingerprint differs): run `dglmapsparse label`")
+    if not np.isin(label, (0, 1)).all():
+        raise InputError(path, "labels must be 0 or 1")
+    return label
 
 
 def add_arguments(parser: argparse.ArgumentParser):

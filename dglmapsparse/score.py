@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from .graph import load_meta, load_scoring_inputs
-from .io_utils import InputError, atomic_file
+from .io_utils import InputError, atomic_file, to_json
 
 SCORES_FORMAT = "dglmapsparse-scores/1"
 
@@ -39,7 +39,7 @@ def write_scores(out, scores, info):
     out = Path(out)
     with atomic_file(out) as tmp:
         with open(tmp, "wb") as f:
-            np.savez(f, score=scores.astype(np.float32), info=json.dumps(dict(format=SCORES_FORMAT, **info)))
+            np.savez(f, score=scores.astype(np.float32), info=to_json(dict(format=SCORES_FORMAT, **info)))
     histogram(scores, out.with_suffix(".png"), info.get("checkpoint", ""))
 
 
@@ -86,11 +86,15 @@ def main(graph_dir, checkpoint, out):
     model, doc = model_from_checkpoint(checkpoint)
     meta = load_meta(graph_dir)
     inputs = load_scoring_inputs(graph_dir)  # not the heterograph: scoring reads no keypoint
+    width = inputs["desc_sum"].shape[1]
+    if width != model.in_width:
+        raise InputError(checkpoint, f"a model of {model.in_width}-D descriptors; this map's are {width}-D")
     t = time.perf_counter()
     scores = score_inputs(model, inputs)
     seconds = time.perf_counter() - t
-    info = dict(graph=str(Path(graph_dir).absolute()), map=meta["map"], checkpoint=str(Path(checkpoint).absolute()),
-                epoch=doc["epoch"], n_map_points=len(scores), seconds=round(seconds, 3))  # fmt: skip
+    info = dict(graph=str(Path(graph_dir).absolute()), map=meta["map"], map_fingerprint=meta.get("map_fingerprint"),
+                checkpoint=str(Path(checkpoint).absolute()), epoch=doc["epoch"], n_map_points=len(scores),
+                seconds=round(seconds, 3))  # fmt: skip
     write_scores(out, scores, info)
     print(f"{out}: {len(scores)} points scored in {seconds:.2f} s, {int((scores > 0.1).sum())} above 0.1")
     return scores

@@ -96,8 +96,10 @@ def select(method, graph_dir, n_desired, conf=None, seed=0, queries="test", scor
         if scores is None:
             raise InputError("--scores", "method gnn needs the scores of `dglmapsparse score`")
         values, scores_info = read_scores(scores, n_p)
-        if scores_info.get("map") not in (None, meta["map"]):
-            raise InputError(scores, f"scores the map {scores_info['map']}, not this graph's {meta['map']}")
+        ours, theirs = meta.get("map_fingerprint"), scores_info.get("map_fingerprint")
+        if (ours and theirs and ours != theirs) or (not (ours and theirs) and scores_info.get("map") not in (
+                None, meta["map"])):  # fmt: skip
+            raise InputError(scores, f"scores the map {scores_info.get('map')}, not this graph's {meta['map']}")
         sel = gnn_selection(values, n_desired, seed)
         points, info = sel.points, dict(scores=str(scores), **sel.info)
     elif method == "ilp-map":
@@ -109,7 +111,7 @@ def select(method, graph_dir, n_desired, conf=None, seed=0, queries="test", scor
     info["seconds"] = round(time.perf_counter() - t0, 3)
     # on the map's visibility for every method (ilp-map's own objective is this quantity)
     info["kcover_objective"] = kcover.objective(visibility, points, conf)
-    return Selection(np.sort(points), method, n_desired, seed, n_p, info)
+    return Selection(np.sort(points), method, n_desired, seed, n_p, info, meta.get("map_fingerprint"))
 
 
 def main(method, graph_dir, n_desired, out, conf=None, seed=0, queries="test", scores=None):

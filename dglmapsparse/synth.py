@@ -47,7 +47,7 @@ import numpy as np
 
 from . import pairs
 from .config import override, read_json
-from .io_utils import InputError, atomic_dir
+from .io_utils import InputError, atomic_dir, to_json
 
 logger = logging.getLogger(__name__)
 
@@ -746,7 +746,7 @@ def main(preset="tiny", seed=0, out="data/synthetic", triangulate=False, overrid
                 tri.main(slice_dir / "map", slice_dir / "map_colmap", pairs=slice_dir / "pairs_map.txt")
             logger.info("slice %d: %s", k, summary[f"slice{k}"])
         info = dict(version=WORLD_VERSION, preset=preset, seed=seed, config=asdict(conf), slices=summary)
-        (tmp / "world.json").write_text(json.dumps(info, indent=1) + "\n")
+        (tmp / "world.json").write_text(to_json(info, indent=1) + "\n")
     for name, s in summary.items():
         print(
             f"{out}/{name}: {s['n_map_images']} map images, {s['n_query_images']} query images, "

@@ -30,7 +30,7 @@ import torch
 
 from . import config as config_mod
 from .graph import load_graph, load_meta, load_scoring_inputs
-from .io_utils import InputError, atomic_file
+from .io_utils import InputError, atomic_file, run_lock, to_json
 from .labels import load_labels
 from .losses import LossConfig, to_torch_sparse, total_loss, training_area
 from .model import ModelConfig, blocks_input, build, scored_points
@@ -176,9 +176,16 @@ def model_from_checkpoint(path):
     from .model import MapSparsifier
 
     doc = load_checkpoint(path)
-    conf = config_mod.override(ModelConfig(), doc["config"]["model"], path)
-    model = MapSparsifier(doc["in_width"], conf)
-    model.load_state_dict(doc["model"])
+    try:
+        conf = config_mod.override(ModelConfig(), doc["config"]["model"], path)
+        model = MapSparsifier(int(doc["in_width"]), conf)
+    except (KeyError, TypeError, ValueError) as e:
+        raise InputError(path, f"a checkpoint without a usable model config ({type(e).__name__}: {e})") from e
+    try:
+        model.load_state_dict(doc["model"])
+    except (KeyError, RuntimeError) as e:  # weights of another architecture or width than its config says
+        first = str(e).strip().splitlines()[-1].strip()[:160]
+        raise InputError(path, f"its weights do not fit its model config ({first})") from e
     return model.eval(), doc
 
 
@@ -194,8 +201,6 @@ def _last_checkpoint(out):
 
 def main(graphs, out, val: Validation, conf: Optional[TrainConfig] = None, seed=0, resume=False, progress=True):
     """Train on ``graphs`` (graph folders with labels), validate on ``val``; returns the metrics."""
-    from tqdm import tqdm
-
     conf = conf or TrainConfig()
     out = Path(out)
     if conf.epochs < 1 or conf.images_per_step < 1 or conf.val_budget < 1:
@@ -212,6 +217,13 @@ def main(graphs, out, val: Validation, conf: Optional[TrainConfig] = None, seed=
     val_inputs = load_scoring_inputs(val.graph)
     model = build(in_width, conf.model, seed)
     opt = torch.optim.AdamW(model.parameters(), lr=conf.lr, betas=tuple(conf.betas), weight_decay=conf.weight_decay)
+    with run_lock(out, "training folder"):  # two trainings into one folder would mix checkpoints
+        return _train(model, opt, graphs, slices, val_inputs, out, val, conf, seed, resume, progress, in_width)
+
+
+def _train(model, opt, graphs, slices, val_inputs, out, val, conf, seed, resume, progress, in_width):
+    from tqdm import tqdm
+
     metrics, best, start = [], None, 0
     last = _last_checkpoint(out) if resume else None
     if last is not None:
@@ -222,7 +234,7 @@ def main(graphs, out, val: Validation, conf: Optional[TrainConfig] = None, seed=
         opt.load_state_dict(doc["optimizer"])
         metrics, best, start = doc["metrics"], doc["best"], doc["epoch"] + 1
         print(f"{out}: resuming after epoch {doc['epoch']}")
-    elif not resume and out.exists() and any(out.iterdir()):
+    elif not resume and any(p.name != ".lock" for p in out.iterdir()):
         raise InputError(out, "holds an earlier run: pass --resume to continue it, or choose another --out")
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.json").write_text(json.dumps(dict(config=asdict(conf), seed=seed, graphs=list(map(str, graphs)),
@@ -264,7 +276,7 @@ def main(graphs, out, val: Validation, conf: Optional[TrainConfig] = None, seed=
 
 def write_metrics(out, metrics, best):
     with atomic_file(out / "metrics.json") as tmp:
-        tmp.write_text(json.dumps(dict(best=best, epochs=metrics), indent=1) + "\n")
+        tmp.write_text(to_json(dict(best=best, epochs=metrics), indent=1) + "\n")
     plot(metrics, out / "training.png")
 
 

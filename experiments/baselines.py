@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from dglmapsparse import evaluate, graph, kcover, labels, localize, select_points, sparsify
+from dglmapsparse.io_utils import to_json
 
 DETERMINISTIC = {"ilp-map", "ilp-query"}  # run once, with the first seed
 CAMERAS = ("cam0", "cam1")  # the training camera, the held-out camera (synthetic names; CMU's are c0, c1)
@@ -112,7 +113,7 @@ def collect(out):
         row["localizer"], row["seconds"], row["eval"] = rec["localizer"], rec["seconds"], str(path.parent)
         row["mean_matches"] = float(np.mean([q["n_matches"] for q in rec["queries"]]))
         records.append(row)
-    (out / "results.json").write_text(json.dumps(records, indent=1) + "\n")
+    (out / "results.json").write_text(to_json(records, indent=1) + "\n")
     return records
 
 

@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from dglmapsparse import evaluate
+from dglmapsparse.io_utils import to_json
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = ROOT / "data" / "paper" / "table1.json"
@@ -235,7 +236,7 @@ def main(run, methods=None, setting=None):
     (run / "table1.md").write_text("\n".join(lines) + "\n")
     summary = {k: {m: dict(mean=v[0].tolist(), spread=v[1].tolist(), seeds=v[2]) for m, v in d.items()}
                for k, d in got.items()}  # fmt: skip
-    (run / "table1.json").write_text(json.dumps(dict(sizes_kpts=at.tolist(), recall=summary), indent=1) + "\n")
+    (run / "table1.json").write_text(to_json(dict(sizes_kpts=at.tolist(), recall=summary), indent=1) + "\n")
     return lines
 
 
