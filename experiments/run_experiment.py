@@ -21,9 +21,12 @@ every method, four budgets.
 """
 
 import argparse
+import contextlib
 import json
 import os
 import re
+import shutil
+import signal
 import sys
 import time
 from pathlib import Path
@@ -39,7 +42,7 @@ import table1
 from baselines import stage
 
 from dglmapsparse import config, evaluate, graph, kcover, localize_reference, plot_world, sampler, synth, triangulate
-from dglmapsparse.io_utils import InputError, atomic_file
+from dglmapsparse.io_utils import InputError, Terminated, atomic_file, run_lock, sigterm_as_interrupt, to_json
 
 ROOT = Path(__file__).resolve().parents[1]
 SAMPLES = Path(os.environ.get("DGLMAPSPARSE_SAMPLES", ROOT.parent / "shared" / "data" / "kapture-samples"))
@@ -133,7 +136,7 @@ def samples_run(out: Path):
         ]
     report += ["## Stage times (s)", ""] + [f"- {k}: {v:.1f}" for k, v in timings.items()] + [""]
     (out / "report.md").write_text("\n".join(report))
-    (out / "summary.json").write_text(json.dumps(dict(summary=summary, timings=timings), indent=1, default=float))
+    (out / "summary.json").write_text(to_json(dict(summary=summary, timings=timings), indent=1))
     print("\n".join(report))
     print(f"report: {out / 'report.md'}")
 
@@ -260,8 +263,6 @@ def cmu_run(out: Path, data: Path, slices, methods, budgets, seeds, train_overri
     """Extended CMU Seasons slices under ``data`` (``cmu.py``): checked first, then each turned
     into the study's slice layout under ``out/world``, then the same study."""
     conf = conf or cmu.CMUConfig()
-    cmu.check(data, slices, conf)  # before any work, before the run folder exists
-    out.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
     timings = {}
     world = out / "world"
@@ -323,6 +324,23 @@ def gnn_section(out, gnn, seeds, test, records):
     return lines
 
 
+@contextlib.contextmanager
+def locked_run(out):
+    """The run folder, locked against a second run (refused, not interleaved), and cleared of the
+    temporary outputs a killed run leaves (``.NAME.tmp-*``, ``.NAME.old-*``): with the lock held,
+    no other process can be writing them."""
+    with run_lock(out):
+        stale = [p for p in out.rglob(".*") if ".tmp-" in p.name or ".old-" in p.name]
+        for p in sorted(stale, key=lambda p: len(p.parts)):
+            if p.is_dir() and not p.is_symlink():
+                shutil.rmtree(p, ignore_errors=True)
+            else:
+                p.unlink(missing_ok=True)
+        if stale:
+            print(f"[{out}] removed {len(stale)} temporary output(s) of an interrupted run")
+        yield out
+
+
 def int_list(text):
     try:
         return [int(x) for x in text.split(",") if x]
@@ -373,8 +391,8 @@ def main(argv=None):
         parser.error(f"dataset: {' '.join(datasets)}: give synthetic, samples, or slice names (slice4 slice3 ...)")
     if datasets == ["samples"]:
         out = (args.out or ROOT / "runs" / "samples").absolute()
-        out.mkdir(parents=True, exist_ok=True)
-        return samples_run(out)
+        with locked_run(out):
+            return samples_run(out)
     methods = list(METHODS) if args.table1 else args.methods or (list(METHODS) if args.quick else list(DEFAULT_METHODS))
     seeds = args.seeds or ([0] if args.quick else [0, 1, 2])
     preset = "tiny" if args.quick else args.preset
@@ -388,20 +406,31 @@ def main(argv=None):
             conf = cmu.CMUConfig(local_features=args.local_features, global_features=args.global_features)
             out = (args.out or ROOT / "runs" / f"cmu-{'-'.join(slices)}").absolute()
             budgets = args.budgets or BUDGETS["tiny" if args.quick else "cmu"]
-            return cmu_run(
-                out, args.data.absolute(), slices, methods, budgets, seeds, overrides, args.ilp_time_limit, conf
-            )
+            cmu.check(args.data.absolute(), slices, conf)  # before any work, before the run folder exists
+            with locked_run(out):
+                return cmu_run(
+                    out, args.data.absolute(), slices, methods, budgets, seeds, overrides, args.ilp_time_limit, conf
+                )
         synth.world_config(preset, config=args.world_config)  # a bad config fails before anything is written
         tag = f"-{args.world_config.stem}" if args.world_config else ""
         out = (args.out or ROOT / "runs" / f"synthetic-{preset}-{args.world_seed}{tag}").absolute()
-        out.mkdir(parents=True, exist_ok=True)
         budgets = args.budgets or BUDGETS[preset]
-        synthetic_run(
-            out, preset, args.world_seed, methods, budgets, seeds, args.world_config, overrides, args.ilp_time_limit,
-        )  # fmt: skip
+        with locked_run(out):  # a second run on this folder is refused, not interleaved
+            synthetic_run(
+                out, preset, args.world_seed, methods, budgets, seeds, args.world_config, overrides,
+                args.ilp_time_limit,
+            )  # fmt: skip
     except InputError as e:
         sys.exit(f"run_experiment: error: {e}")
 
 
 if __name__ == "__main__":
-    main()
+    try:
+        with sigterm_as_interrupt():
+            main()
+    except KeyboardInterrupt as e:
+        sig = signal.SIGTERM if isinstance(e, Terminated) else signal.SIGINT
+        print(
+            f"run_experiment: interrupted by {sig.name}; finished stages are kept: rerun to continue", file=sys.stderr
+        )
+        sys.exit(128 + sig)
