@@ -108,6 +108,29 @@ def tiny_graph(synth_tiny, tmp_path_factory):
     return root / "graph"
 
 
+@pytest.fixture(scope="session")
+def trainable(tiny_graph, tmp_path_factory):
+    """A copy of the tiny graph with K-Cover labels from its training queries."""
+    from dglmapsparse import labels
+
+    out = tmp_path_factory.mktemp("gnn") / "graph"
+    shutil.copytree(tiny_graph, out)
+    labels.main(out, "train", 150)
+    return out
+
+
+@pytest.fixture(scope="session")
+def val(trainable, synth_tiny):
+    # tiny has one slice: the smoke validation localizes its training camera (never its test one)
+    from dglmapsparse import train
+
+    s = synth_tiny / "slice0"
+    return train.Validation(str(trainable), str(s / "map"), str(s / "query"), str(s / "pairs_query_map.txt"), ["cam0"])
+
+
+QUICK_TRAINING = {"epochs": 2, "images_per_step": 8, "val_budget": 150}  # 9 steps per epoch on tiny
+
+
 def snapshot(folder):
     """Every file below ``folder`` with its size and mtime: to check inputs are left alone."""
     return sorted((str(p.relative_to(folder)), p.stat().st_size, p.stat().st_mtime_ns) for p in Path(folder).rglob("*"))

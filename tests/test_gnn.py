@@ -1,15 +1,14 @@
 """The GNN on the tiny world: model paths agree, losses, training, resume, scoring, selection, inputs."""
 
 import json
-import shutil
 
 import numpy as np
 import pytest
 import torch
-from conftest import run_cli
+from conftest import QUICK_TRAINING, run_cli
 
 from dglmapsparse import graph as G
-from dglmapsparse import kapture_io, labels, localize, losses, model, sampler, score, select_points, sparsify, train
+from dglmapsparse import kapture_io, localize, losses, model, sampler, score, select_points, sparsify, train
 from dglmapsparse.io_utils import InputError
 
 # the map-side fields the graph may hold; anything query-derived would be a leak into the blocks
@@ -17,25 +16,8 @@ MAP_FIELDS = {"desc", "xy", "image", "kp_index", "xyz", "n_obs", "sensor", "time
               "n_kpts_file"}  # fmt: skip
 
 
-@pytest.fixture(scope="module")
-def trainable(tiny_graph, tmp_path_factory):
-    """A copy of the tiny graph with K-Cover labels from its training queries."""
-    out = tmp_path_factory.mktemp("gnn") / "graph"
-    shutil.copytree(tiny_graph, out)
-    labels.main(out, "train", 150)
-    return out
-
-
-@pytest.fixture(scope="module")
-def val(trainable, synth_tiny):
-    # tiny has one slice: the smoke validation localizes its training camera (never its test one)
-    s = synth_tiny / "slice0"
-    return train.Validation(str(trainable), str(s / "map"), str(s / "query"), str(s / "pairs_query_map.txt"), ["cam0"])
-
-
 def quick_conf(**changes):
-    return train.config_mod.override(train.TrainConfig(), {"epochs": 2, "images_per_step": 8, "val_budget": 150,
-                                                           **changes}, "test")  # fmt: skip
+    return train.config_mod.override(train.TrainConfig(), {**QUICK_TRAINING, **changes}, "test")
 
 
 @pytest.mark.parametrize("kind", model.G2_KINDS)
