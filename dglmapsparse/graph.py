@@ -257,8 +257,19 @@ def load_query_arrays(graph_dir, name):
     path = Path(graph_dir) / f"queries_{name}.npz"
     if not path.is_file():
         raise InputError(path, "no such localized query set in this graph")
-    with np.load(path) as z:
-        return {k: z[k] for k in z.files}
+    try:
+        with np.load(path) as z:
+            arrays = {k: z[k] for k in z.files}
+    except Exception as e:  # truncated, not an npz
+        raise InputError(path, f"unreadable ({type(e).__name__}): rebuild the graph") from e
+    missing = {"image_names", "point", "image"} - set(arrays)
+    if missing:
+        raise InputError(path, f"not a localized query set (no {sorted(missing)})")
+    meta = load_meta(graph_dir)
+    n_points, point = meta.get("n_points"), arrays["point"]
+    if n_points is not None and len(point) and (point.min() < 0 or point.max() >= n_points):
+        raise InputError(path, f"names point {int(point.max())}, but the map has {n_points} points")
+    return arrays
 
 
 def query_image_counts(graph_dir, name, n_points):

@@ -316,3 +316,112 @@ def test_files_made_for_another_map_or_model_are_refused(trainable, synth_tiny, 
     np.savez(bad / "labels_train.npz", label=np.zeros(n - 1, np.uint8))
     with pytest.raises(io_utils.InputError, match=f"but the graph has {n}"):
         train.SliceData.load(bad)
+
+
+def _truncate(path, keep=0.5):
+    data = path.read_bytes()
+    path.write_bytes(data[: int(len(data) * keep)])
+
+
+def _npy(name, change):
+    def mutate(g):
+        a = np.load(g / name)
+        np.save(g / name, change(a))
+
+    return mutate
+
+
+def _meta(change):
+    def mutate(g):
+        meta = json.loads((g / graph.META_FILE).read_text())
+        change(meta)
+        (g / graph.META_FILE).write_text(json.dumps(meta))
+
+    return mutate
+
+
+def _labels_of_another_map(g):
+    n = json.loads((g / graph.META_FILE).read_text())["n_points"]
+    np.savez(g / "labels_train.npz", label=np.ones(n, np.uint8), map_fingerprint=np.array("0" * 16))
+
+
+def _nan_desc(a):
+    a = a.copy()
+    a[5, 3] = np.nan
+    return a
+
+
+# (id, mutation of a copy of a labelled graph folder, file named, problem, commands it reaches)
+GRAPH_CASES = [
+    ("no-meta", lambda g: (g / graph.META_FILE).unlink(), "", "not a graph folder", "label select score train sample"),
+    ("meta-not-json", lambda g: (g / graph.META_FILE).write_text("{"), graph.META_FILE, "not JSON",
+     "label select score train sample"),
+    ("meta-old-format", _meta(lambda m: m.update(format="dglmapsparse-graph/2")), "", "rebuild it",
+     "label select score train sample"),
+    ("graph-bin-truncated", lambda g: _truncate(g / graph.GRAPH_FILE), graph.GRAPH_FILE, "unreadable",
+     "label select train sample"),
+    ("graph-bin-of-another-size", _meta(lambda m: m.update(n_points=m["n_points"] + 1)), graph.GRAPH_FILE,
+     "point nodes, but meta.json says", "label select train sample"),
+    ("desc-truncated", lambda g: _truncate(g / graph.DESC_FILE), graph.DESC_FILE, "unreadable",
+     "label select train sample"),
+    ("desc-rows", _npy(graph.DESC_FILE, lambda a: a[:-1]), graph.DESC_FILE, "descriptors, expected",
+     "label select train sample"),
+    ("desc-nan", _npy(graph.DESC_FILE, _nan_desc), graph.DESC_FILE, "NaN or infinite", "label select train sample"),
+    ("desc-sum-rows", _npy("point_desc_sum.npy", lambda a: a[:-1]), "point_desc_sum.npy", "points, expected",
+     "score train"),
+    ("desc-sum-truncated", lambda g: _truncate(g / "point_desc_sum.npy"), "point_desc_sum.npy", "unreadable",
+     "score train"),
+    ("knn-out-of-range", _npy("point_knn.npy", lambda a: a + 1), "point_knn.npy", "not a kNN table", "score train"),
+    ("queries-truncated", lambda g: _truncate(g / "queries_train.npz"), "queries_train.npz", "unreadable",
+     "label select-ilp-query"),
+    ("labels-truncated", lambda g: _truncate(g / "labels_train.npz"), "labels_train.npz", "not a labels file",
+     "train"),
+    ("labels-of-another-map", _labels_of_another_map, "labels_train.npz", "another map's points", "train"),
+    ("budget-0", lambda g: None, None, "--n-desired: 0 is not in 1..", "label-0 select-0"),
+    ("budget-above-points", lambda g: None, None, "--n-desired: 1000000 is not in 1..", "label-big select-big"),
+]  # fmt: skip
+
+
+def graph_command(name, g, out, synth_tiny, conf_file, checkpoint):
+    s = synth_tiny / "slice0"
+    base = name.split("-")[0]
+    n = {"0": 0, "big": 1000000}.get(name.split("-")[-1], 50)
+    return {
+        "label": ["label", "--graph", g, "--n-desired", n],
+        "select": ["select", "--method", "random", "--graph", g, "--n-desired", n, "--out", out / "s.json"],
+        "select-ilp-query": ["select", "--method", "ilp-query", "--queries", "train", "--graph", g, "--n-desired", 50,
+                             "--out", out / "s.json"],
+        "score": ["score", "--graph", g, "--checkpoint", checkpoint, "--out", out / "s.npz"],
+        "train": ["train", "--graph", g, "--val-graph", g, "--val-map", s / "map", "--val-query", s / "query",
+                  "--val-pairs", s / "pairs_query_map.txt", "--val-sensors", "cam0", "--config", conf_file,
+                  "--epochs", 1, "--out", out / "train"],
+        "sample": ["sample", "--graph", g, "--image", 0],
+    }[name if name == "select-ilp-query" else base]  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    "case,command",
+    [(c[0], cmd) for c in GRAPH_CASES for cmd in c[4].split()],
+    ids=[f"{c[0]}-{cmd}" for c in GRAPH_CASES for cmd in c[4].split()],
+)
+def test_bad_graph_folder_inputs(case, command, trainable, synth_tiny, conf_file, uninterrupted, tmp_path, capsys):
+    """Every command reading a graph folder: one line naming the file and the problem, exit 2,
+    no output written, the folder untouched."""
+    import shutil
+
+    from conftest import snapshot
+
+    _, mutate, named, problem, _ = next(c for c in GRAPH_CASES if c[0] == case)
+    g = tmp_path / "graph"
+    shutil.copytree(trainable, g)
+    mutate(g)
+    before = snapshot(g)
+    out = tmp_path / "out"
+    out.mkdir()
+    args = graph_command(command, g, out, synth_tiny, conf_file, uninterrupted / "best.pt")
+    code = cli.main([str(a) for a in args])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1, (code, err)
+    assert (named is None or str(g / named) in err[0]) and problem in err[0], err[0]  # None: an option
+    assert not any(out.iterdir()), list(out.iterdir())
+    assert snapshot(g) == before, "the graph folder was modified"
