@@ -215,10 +215,22 @@ def main(graphs, out, val: Validation, conf: Optional[TrainConfig] = None, seed=
         if d.g.nodes["keypoint"].data["desc"].shape[1] != in_width:
             raise InputError(d.name, f"descriptors of another size than {slices[0].name}'s {in_width}")
     val_inputs = load_scoring_inputs(val.graph)
+    _check_validation_map(val)
     model = build(in_width, conf.model, seed)
     opt = torch.optim.AdamW(model.parameters(), lr=conf.lr, betas=tuple(conf.betas), weight_decay=conf.weight_decay)
     with run_lock(out, "training folder"):  # two trainings into one folder would mix checkpoints
         return _train(model, opt, graphs, slices, val_inputs, out, val, conf, seed, resume, progress, in_width)
+
+
+def _check_validation_map(val: Validation):
+    """The validation map must be the one its graph was built from: the scores of one map's
+    points would select another map's points by id, and validate nothing."""
+    from .io_utils import map_fingerprint
+    from .kapture_io import read_map_kapture
+
+    expected = load_meta(val.graph).get("map_fingerprint")
+    if expected and map_fingerprint(read_map_kapture(val.map)[2]) != expected:
+        raise InputError(val.map, f"is not the map of the validation graph {val.graph} (its points differ)")
 
 
 def _train(model, opt, graphs, slices, val_inputs, out, val, conf, seed, resume, progress, in_width):

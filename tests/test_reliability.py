@@ -279,6 +279,23 @@ def test_checkpoints_of_another_model_are_refused(uninterrupted, trainable, tmp_
     assert not (tmp_path / "s.npz").exists() and not list(tmp_path.glob(".s.npz*"))
 
 
+def test_training_validated_on_another_map_is_refused(trainable, synth_tiny, conf_file, tmp_path, capsys):
+    import shutil
+
+    other = tmp_path / "other"
+    shutil.copytree(synth_tiny / "slice0" / "map", other)
+    points = other / "reconstruction" / "points3d.txt"
+    lines = points.read_text().splitlines()
+    lines[2] = "99.0" + lines[2][lines[2].index(",") :]  # one point moved
+    points.write_text("\n".join(lines) + "\n")
+    args = train_args(trainable, synth_tiny, conf_file, tmp_path / "run")
+    args[args.index("--val-map") + 1] = other
+    code = cli.main([str(a) for a in args])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and f"{other}: is not the map of the validation graph" in err[0], err
+    assert not (tmp_path / "run").exists()
+
+
 def test_files_made_for_another_map_or_model_are_refused(trainable, synth_tiny, tmp_path, capsys):
     """Selections, scores and labels carry the map's fingerprint; checkpoints their model config."""
     meta = graph.load_meta(trainable)
