@@ -341,11 +341,18 @@ def locked_run(out):
         yield out
 
 
-def int_list(text):
+def int_list(text, least=0):
     try:
-        return [int(x) for x in text.split(",") if x]
+        values = [int(x) for x in text.split(",") if x]
     except ValueError:
         raise argparse.ArgumentTypeError(f"not a comma-separated list of integers: {text!r}")
+    if not values or min(values) < least:
+        raise argparse.ArgumentTypeError(f"{text!r}: give integers of at least {least}")
+    return values
+
+
+def budget_list(text):
+    return int_list(text, least=1)  # a map of 0 points localizes nothing
 
 
 def method_list(text):
@@ -371,7 +378,7 @@ def main(argv=None):
         f" {','.join(DEFAULT_METHODS)}"
     )  # fmt: skip
     parser.add_argument("--table1", action="store_true", help="every row of the paper's Table 1: --methods all")
-    parser.add_argument("--budgets", type=int_list, help="points to keep (default: per preset)")
+    parser.add_argument("--budgets", type=budget_list, help="points to keep (default: per preset)")
     parser.add_argument("--quick", action="store_true", help="the tiny preset, one seed, every method, few budgets")
     parser.add_argument(
         "--world-config", type=Path, help="JSON file of world fields to change (passed to dglmapsparse synth --config)"

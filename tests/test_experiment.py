@@ -32,6 +32,32 @@ def comparable(records):
                    for r in records))  # fmt: skip
 
 
+def untimed(report, out):
+    """report.md without what differs between two runs of the same inputs: times and folders
+    (timing lines, and the columns of tables whose header names a time)."""
+    import re
+
+    timed = re.compile(r"\d\s?m?s\b|seconds|\btimes?\b.*\(m?s\)", re.I)  # "12.5 s", "Stage times (s)"
+    timed_column = re.compile(r"(^|\s)m?s($|\s\()|\(m?s\)|seconds|time", re.I)  # "train s", "scoring s (..."
+    lines, drop, in_table, skip = [], set(), False, False
+    for line in report.replace(str(out), "RUN").splitlines():
+        if line.startswith("#"):  # a section of times ("Stage times"): only this invocation's stages
+            skip = bool(timed.search(line))
+        if skip:
+            continue
+        row = line.startswith("|")
+        cells = line.split("|")
+        if row and not in_table:  # a table's header
+            drop = {i for i, c in enumerate(cells) if timed_column.search(c.strip())}
+        if row:
+            line = "|".join(c for i, c in enumerate(cells) if i not in drop)
+        elif timed.search(line):
+            continue
+        in_table = row
+        lines.append(line)
+    return "\n".join(lines)
+
+
 def check_outputs(out, slices, methods=ALL_METHODS, budgets=QUICK_BUDGETS, seeds=(0,)):
     for name in OUTPUTS:
         assert (out / name).is_file() and (out / name).stat().st_size > 500, name
@@ -65,6 +91,10 @@ def test_quick_study_every_method_every_output_and_resume_after_a_kill(tmp_path)
     seen = []
     for line in proc.stdout:
         seen.append(line)
+        if line.startswith("[train gat-sum seed 0] ..."):
+            # a second run on the same folder, while the first works: refused at once, nothing written
+            second = run(out)
+            assert second.returncode != 0 and "another run is using this run folder" in second.stderr, second.stderr
         if line.startswith("[train gat-mean seed 0] ..."):
             break
     time.sleep(4)  # inside gat-mean's training
@@ -75,6 +105,8 @@ def test_quick_study_every_method_every_output_and_resume_after_a_kill(tmp_path)
 
     again = run(out)
     assert again.returncode == 0, again.stderr[-3000:]
+    debris = [p for p in out.rglob(".*") if ".tmp-" in p.name or ".old-" in p.name]
+    assert not debris, debris
     assert "[localize slice0 train queries (cam0) on the full map] reusing" in again.stdout
     assert "[train gat-sum seed 0] reusing" in again.stdout and "[train gat-mean seed 0] ..." in again.stdout
     records, report = check_outputs(out, ["slice0"])
@@ -86,11 +118,13 @@ def test_quick_study_every_method_every_output_and_resume_after_a_kill(tmp_path)
     sel = json.loads((out / "selections" / "slice0" / "gat-sum-100-s0.json").read_text())
     assert sel["method"] == "gat-sum" and sel["info"]["kcover_objective"] > 0
 
-    # the same records as an uninterrupted run (of the methods trained before and after the kill)
-    fresh = run(tmp_path / "fresh", "--methods", "random,ilp-map,gat-sum,gat-mean")
+    # the same records, Table 1 and report as an uninterrupted run
+    fresh = run(tmp_path / "fresh")
     assert fresh.returncode == 0, fresh.stderr[-3000:]
-    subset = [r for r in records if r["method"] in ("full", "random", "ilp-map", "gat-sum", "gat-mean")]
-    assert comparable(json.loads((tmp_path / "fresh" / "results.json").read_text())) == comparable(subset)
+    assert comparable(json.loads((tmp_path / "fresh" / "results.json").read_text())) == comparable(records)
+    for name in ("table1.json", "table1.md"):
+        assert (tmp_path / "fresh" / name).read_text() == (out / name).read_text(), name
+    assert untimed(report, out) == untimed((tmp_path / "fresh" / "report.md").read_text(), tmp_path / "fresh")
 
     # a rerun redoes nothing; one more budget runs only that budget's selections
     more = run(out, "--budgets", "5,20,100,300,150")
@@ -143,6 +177,11 @@ def test_cmu_layout_with_a_synthetic_slice_runs_to_a_report(tmp_path, colmap):
 def test_bad_study_options(tmp_path):
     result = run(tmp_path / "x", "--methods", "random,gnn")
     assert result.returncode == 2 and "unknown method(s) ['gnn']" in result.stderr
+    for budgets in ("0,100", "-5", ","):
+        result = run(tmp_path / "x", "--budgets", budgets)
+        assert result.returncode == 2 and "--budgets" in result.stderr and "at least 1" in result.stderr
+    result = run(tmp_path / "x", "--seeds", "a")
+    assert result.returncode == 2 and "not a comma-separated list of integers" in result.stderr
     assert not (tmp_path / "x").exists()
 
 
