@@ -32,6 +32,6 @@ setup(
         "tqdm",
         "pyyaml",
     ],
-    extras_require={"test": ["pytest"]},
+    extras_require={"test": ["pytest", "hypothesis==6.151.9"]},  # tests/test_fuzz.py
     entry_points={"console_scripts": ["dglmapsparse=dglmapsparse.cli:main"]},
 )

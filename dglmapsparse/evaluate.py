@@ -13,7 +13,6 @@ linearly interpolated at given #kpts, averaged over slices weighted by their num
 """
 
 import argparse
-import json
 import logging
 import re
 import shutil
@@ -23,7 +22,7 @@ from pathlib import Path
 import kapture
 import numpy as np
 
-from .io_utils import atomic_dir, run_tool, script_path
+from .io_utils import atomic_dir, run_tool, script_path, to_json
 from .localize import LocalizeConfig, add_localizer_arguments, config, localize, write_localized
 from .sparsify import read_provenance
 
@@ -82,14 +81,16 @@ def _kapture_evaluate(localized, query, names, out, log):
 
 def main(
     map_dir, query_dir, pairs_file, out, localizer="fast", keypoints=None, descriptors=None, conf=None, labels=None,
-    sensors=None,
+    sensors=None, allow_unknown_pairs=False,
 ):  # fmt: skip
     """Localize, evaluate, write OUT/results.json and OUT/poses; returns the results record."""
     conf = conf or LocalizeConfig()
     provenance = read_provenance(map_dir) or {}
     with atomic_dir(out) as tmp:
         work = tmp / "work"
-        loc, m, q = localize(map_dir, query_dir, pairs_file, localizer, keypoints, descriptors, conf, work, sensors)
+        loc, m, q = localize(
+            map_dir, query_dir, pairs_file, localizer, keypoints, descriptors, conf, work, sensors, allow_unknown_pairs
+        )
         gt_names = ground_truth_names(q)
         errors = pose_errors(loc, q, gt_names) if gt_names else {}
         record = {
@@ -127,7 +128,7 @@ def main(
             shutil.copy(work / "pipeline.log", tmp / "pipeline.log")
         shutil.rmtree(work, ignore_errors=True)
         write_localized(tmp / "poses", loc, q, with_observations=False)
-        (tmp / "results.json").write_text(json.dumps(record, indent=1) + "\n")
+        (tmp / "results.json").write_text(to_json(record, indent=1) + "\n")
     if not gt_names:
         print(
             f"dglmapsparse evaluate: {Path(query_dir) / 'sensors' / 'trajectories.txt'}: no ground truth poses; "
@@ -182,5 +183,5 @@ def run(args):
     sensors = args.query_sensors.split(",") if args.query_sensors else None
     main(
         args.map, args.query, args.pairs, args.out, args.localizer, args.keypoints, args.descriptors, conf, labels,
-        sensors,
+        sensors, args.allow_unknown_pairs,
     )  # fmt: skip

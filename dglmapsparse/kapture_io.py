@@ -10,11 +10,21 @@ A *localized query kapture* is an ordinary kapture folder holding the query imag
 (``sensors/``), their keypoints and descriptors, the estimated poses, and
 ``reconstruction/observations.txt`` whose point ids are the *map's* point ids: the inlier
 2D-3D matches of each localized query. ``localize_reference`` writes such folders.
+
+Every command that reads a map (graph, sparsify, localize, evaluate) checks it here, the same
+way: ``read_map_kapture`` (readable by kapture, points3d present and finite, poses whole and
+finite), ``read_map_observations`` (observations naming existing images, keypoints and points,
+one point per keypoint, observing images posed and with feature files) and, for each feature
+file, ``read_image_features`` (a whole number of rows of its config's dtype and dsize, as many
+keypoints as descriptors, finite values). Bad input is an InputError naming the file (cases:
+tests/test_bad_input.py; random damage: tests/test_fuzz.py). The checks over observations and
+features are numpy passes, a small part of reading the files.
 """
 
 import argparse
 import contextlib
 import logging
+import os
 import shutil
 import warnings
 from dataclasses import dataclass, field
@@ -105,53 +115,158 @@ def read_structure(path):
     return read_kapture(path, STRUCTURE_ONLY)
 
 
+# The parts kapture_from_dir loads after sensors.txt, in its order (each may depend on the earlier ones).
+LOAD_ORDER = [
+    kapture.Rigs, kapture.Trajectories, kapture.RecordsCamera, kapture.RecordsDepth, kapture.RecordsLidar,
+    kapture.RecordsWifi, kapture.RecordsBluetooth, kapture.RecordsGnss, kapture.RecordsAccelerometer,
+    kapture.RecordsGyroscope, kapture.RecordsMagnetic, kapture.Keypoints, kapture.Descriptors,
+    kapture.GlobalFeatures, kapture.Matches, kapture.Points3d, kapture.Observations,
+]  # fmt: skip
+RECONSTRUCTION = (kapture.Keypoints, kapture.Descriptors, kapture.Points3d)
+FEATURE_CONFIG_READERS = {
+    kapture.Keypoints: kcsv.keypoints_config_from_file,
+    kapture.Descriptors: kcsv.descriptors_config_from_file,
+    kapture.GlobalFeatures: kcsv.global_features_config_from_file,
+}
+# No local feature has more values per keypoint; a larger dsize is a damaged config file.
+MAX_DSIZE = 1 << 24
+
+
 def read_kapture(path, skip=(kapture.Observations, kapture.Matches, kapture.GlobalFeatures)):
     path = Path(path)
     if not path.is_dir():
         raise InputError(path, "not a folder")
-    if not (path / "sensors" / "sensors.txt").is_file():
+    sensors_file = path / "sensors" / "sensors.txt"
+    if not sensors_file.is_file():
         raise InputError(path, "not a kapture folder (no sensors/sensors.txt)")
+    skip = list(skip)
+    version, current = kcsv.get_version_from_csv_file(str(sensors_file)), kcsv.current_format_version()
+    if version is None:
+        raise InputError(sensors_file, f"no kapture format header (its first line is '# kapture format: {current}')")
+    # kapture skips the reconstruction of another format with a log line, and we would then say
+    # the map has no points: the version is the problem
+    if version != current and any(t not in skip for t in RECONSTRUCTION):
+        raise InputError(sensors_file, f"kapture format {version}: the reconstruction is read in format {current} only")
     try:
         # Observations are read separately, unfiltered: kapture_from_dir silently drops those
         # that name an image without keypoints, and we want to report them instead.
-        with warnings.catch_warnings():
-            # an empty points3d.txt makes numpy warn; we report it ourselves, in one line
-            warnings.filterwarnings("ignore", message="loadtxt: input contained no data")
-            return kcsv.kapture_from_dir(str(path), skip_list=list(skip))
+        return _kapture_from_dir(path, skip)
     except Exception as e:  # kapture raises asserts/ValueErrors with no file name
-        raise InputError(path, f"kapture could not read it: {type(e).__name__}: {e}") from e
+        what = f"{type(e).__name__}: {e}" if str(e) else type(e).__name__
+        raise InputError(_unreadable_part(path, skip), f"kapture could not read it: {what}") from e
+
+
+def _kapture_from_dir(path, skip):
+    with warnings.catch_warnings():
+        # an empty points3d.txt makes numpy warn; we report it ourselves, in one line
+        warnings.filterwarnings("ignore", message="loadtxt: input contained no data")
+        return kcsv.kapture_from_dir(str(path), skip_list=list(skip))
+
+
+def _unreadable_part(path, skip):
+    """The file kapture_from_dir fails on (its errors name none): the first part, in its loading
+    order, that fails to load with the parts before it; the kapture folder if none does. Only
+    called after a failure, so that reading a kapture costs no more than kapture's reader."""
+    parts = [t for t in LOAD_ORDER if t not in skip]
+    for k, part in enumerate([kapture.Sensors] + parts):
+        try:
+            _kapture_from_dir(path, [t for t in LOAD_ORDER if t not in parts[:k]])
+        except Exception:
+            return _part_file(path, part)
+    return path
+
+
+def _part_file(path, part):
+    if part in FEATURE_CONFIG_READERS:  # one config file per feature type: the first kapture cannot read
+        for ftype in sorted(kcsv.list_features(part, str(path))):
+            config = path / kcsv.FEATURES_CSV_FILENAMES[part](ftype)
+            try:
+                FEATURE_CONFIG_READERS[part](str(config))
+            except Exception:
+                return config
+        return path / kapture.io.features.FEATURES_DATA_DIRNAMES[part]
+    return path / kcsv.CSV_FILENAMES[part] if part in kcsv.CSV_FILENAMES else path
+
+
+def feature_config(kind, config_file, conf=None):
+    """A keypoints or descriptors config (``conf``, or read from ``config_file`` by kapture's
+    reader), checked: a numeric dtype, a dsize (keypoints: at least x and y) the files can be
+    read with."""
+    what = FEATURE_KINDS[kind]
+    if conf is None:
+        try:
+            conf = FEATURE_CONFIG_READERS[kind](str(config_file))
+        except Exception as e:  # kapture eval()s the dtype: a NameError for an unknown one
+            raise InputError(config_file, f"kapture could not read it: {type(e).__name__}: {e}") from e
+    try:
+        dtype = np.dtype(conf.dtype)
+    except TypeError:
+        dtype = None
+    if dtype is None or not (np.issubdtype(dtype, np.integer) or np.issubdtype(dtype, np.floating)):
+        raise InputError(config_file, f"dtype {getattr(conf.dtype, '__name__', conf.dtype)} is not a number type")
+    least = 2 if kind is kapture.Keypoints else 1  # x, y
+    if not isinstance(conf.dsize, int) or not least <= conf.dsize <= MAX_DSIZE:
+        raise InputError(config_file, f"dsize {conf.dsize} is not a size of {what} ({least} to {MAX_DSIZE} values)")
+    return conf
 
 
 def image_set(kd, path):
+    records_file = Path(path) / "sensors" / "records_camera.txt"
     if kd.records_camera is None or len(kd.records_camera) == 0:
-        raise InputError(Path(path) / "sensors" / "records_camera.txt", "missing or empty")
+        raise InputError(records_file, "missing or empty")
     records = sorted(kapture.flatten(kd.records_camera), key=lambda r: r[2])
     names = [r[2] for r in records]
     if len(set(names)) != len(names):
-        raise InputError(Path(path) / "sensors" / "records_camera.txt", "an image name appears twice")
+        raise InputError(records_file, "an image name appears twice")
+    try:
+        timestamp = np.array([r[0] for r in records], dtype=np.int64)
+    except OverflowError:  # kapture reads timestamps of any size
+        raise InputError(records_file, "a timestamp does not fit in 64 bits") from None
     sensor_ids = sorted({r[1] for r in records})
     session_names = sorted({_session_name(n) for n in names})
-    trajectories = kd.trajectories
-    if trajectories is not None and kd.rigs is not None and len(kd.rigs) > 0:
-        trajectories = kapture.rigs_remove(trajectories, kd.rigs)
-    center = np.full((len(records), 3), np.nan)
-    posed = [
-        i for i, (ts, sensor, _) in enumerate(records) if trajectories is not None and (ts, sensor) in trajectories
-    ]
-    if posed:
-        center[posed] = camera_centers([trajectories[records[i][0], records[i][1]] for i in posed])
     sensor_index = {s: i for i, s in enumerate(sensor_ids)}
     session_index = {s: i for i, s in enumerate(session_names)}
     return ImageSet(
         names=names,
         sensor=np.array([sensor_index[r[1]] for r in records], dtype=np.int64),
         sensor_ids=sensor_ids,
-        timestamp=np.array([r[0] for r in records], dtype=np.int64),
+        timestamp=timestamp,
         session=np.array([session_index[_session_name(n)] for n in names], dtype=np.int64),
         session_names=session_names,
-        center=center,
+        center=pose_centers(kd, path, records),
         n_keypoints=np.zeros(len(records), dtype=np.int64),
     )
+
+
+def pose_centers(kd, path, records):
+    """(N, 3) camera centres of the ``records`` (timestamp, sensor, name), NaN for an image without
+    a pose; a pose that is incomplete (kapture reads empty fields as no rotation or translation)
+    or not finite (NaN, infinite, a zero quaternion) is an InputError naming trajectories.txt."""
+    trajectories = kd.trajectories
+    center = np.full((len(records), 3), np.nan)
+    if trajectories is None or len(records) == 0:
+        return center
+    trajectories_file = Path(path) / "sensors" / "trajectories.txt"
+    try:
+        if kd.rigs is not None and len(kd.rigs) > 0:
+            trajectories = kapture.rigs_remove(trajectories, kd.rigs)
+    except Exception as e:  # composing a rig pose with an incomplete one
+        raise InputError(trajectories_file, f"rig poses could not be composed: {type(e).__name__}: {e}") from e
+    posed = [i for i, (ts, sensor, _) in enumerate(records) if (ts, sensor) in trajectories]
+    poses = [trajectories[records[i][0], records[i][1]] for i in posed]
+    incomplete = [i for i, p in zip(posed, poses) if p.r is None or p.t is None]
+    if incomplete:
+        raise InputError(trajectories_file, f"the pose of image {records[incomplete[0]][2]!r} is incomplete")
+    if posed:
+        with np.errstate(invalid="ignore", over="ignore"):
+            center[posed] = camera_centers(poses)
+        bad = np.flatnonzero(~np.isfinite(center[posed]).all(axis=1))
+        if len(bad):
+            name = records[posed[bad[0]]][2]
+            raise InputError(
+                trajectories_file, f"the pose of image {name!r} is not finite (NaN, infinite or zero rotation)"
+            )
+    return center
 
 
 def camera_centers(poses):
@@ -192,6 +307,9 @@ def feature_types(kd, path, keypoints_type):
         raise InputError(
             Path(path) / "reconstruction" / "descriptors", f"no descriptors for keypoints {keypoints_type!r}"
         )
+    for kind, ftype, features in ((kapture.Keypoints, keypoints_type, kd.keypoints),
+                                  (kapture.Descriptors, desc_types[0], kd.descriptors)):  # fmt: skip
+        feature_config(kind, Path(path) / kcsv.FEATURES_CSV_FILENAMES[kind](ftype), features[ftype])
     return keypoints_type, desc_types[0]
 
 
@@ -231,9 +349,28 @@ def read_observations(path, keypoints_type, image_names, n_points, reader="fast"
     if n_points is not None and (point.max() >= n_points or point.min() < 0):
         bad = int(point[(point >= n_points) | (point < 0)][0])
         raise InputError(obs_file, f"point id {bad} does not exist (the map has {n_points} points)")
+    if keypoint.min() < 0:  # a negative index would silently read a keypoint from the file's end
+        bad = np.flatnonzero(keypoint < 0)[0]
+        raise InputError(obs_file, f"keypoint {keypoint[bad]} of image {image_names[image[bad]]!r} does not exist")
     # Sorting by (image, keypoint) lets us read each feature file once, in order.
     order = _sort_by(image, keypoint)
     return point[order], image[order], keypoint[order]
+
+
+def check_one_point_per_keypoint(path, image_names, point, image, keypoint):
+    """An InputError naming observations.txt if a keypoint observes two points, or one point
+    twice (observations sorted by (image, keypoint), as read_observations returns them): a
+    keypoint is one 2D point of one track. kapture's reader accepts both, and so does
+    read_observations, which repeats it."""
+    same = np.flatnonzero((image[1:] == image[:-1]) & (keypoint[1:] == keypoint[:-1]))
+    if len(same):
+        obs_file = Path(path) / "reconstruction" / "observations.txt"
+        i = same[0]
+        where = f"keypoint {keypoint[i]} of image {image_names[image[i]]!r}"
+        if point[i] == point[i + 1]:
+            raise InputError(obs_file, f"the observation of point {point[i]} by {where} is listed twice")
+        low, high = sorted((int(point[i]), int(point[i + 1])))
+        raise InputError(obs_file, f"{where} observes two points, {low} and {high}")
 
 
 def _sort_by(major, minor):
@@ -269,21 +406,54 @@ def _observations_kapture(obs_file, keypoints_type, image_names):
 def read_image_features(kp_file, desc_file, kconf, dconf, name):
     """One image's keypoints and descriptors, read with kapture's readers: the one place every
     stage (graph, localize, sparsify) reads feature files. ``kconf`` / ``dconf`` give dtype and
-    size (a kapture feature set or config). A missing or unreadable file, a keypoint/descriptor
-    count mismatch or a non-finite descriptor is an InputError naming the file."""
-    for f, what in ((kp_file, "keypoints"), (desc_file, "descriptors")):
+    size (a kapture feature set or config, checked by ``feature_config``). A missing or unreadable
+    file, one whose size is not a whole number of rows (dsize values of dtype), a
+    keypoint/descriptor count mismatch or a non-finite value is an InputError naming the file."""
+    arrays = []
+    for f, conf, what, reader in ((kp_file, kconf, "keypoints", image_keypoints_from_file),
+                                  (desc_file, dconf, "descriptors", image_descriptors_from_file)):  # fmt: skip
         if not Path(f).is_file():
             raise InputError(f, f"missing: the {what} of image {name!r}")
-    try:
-        kps = image_keypoints_from_file(str(kp_file), kconf.dtype, kconf.dsize)
-        descs = image_descriptors_from_file(str(desc_file), dconf.dtype, dconf.dsize)
-    except ValueError as e:
-        raise InputError(kp_file, f"unreadable feature file pair: {e}") from e
+        # numpy reads the whole rows of a truncated file, and says so only in a warning
+        dtype = np.dtype(conf.dtype)
+        row, size = conf.dsize * dtype.itemsize, os.path.getsize(f)
+        if size % row:
+            raise InputError(
+                f, f"{size} bytes: not a whole number of {what} of {conf.dsize} {dtype.name} ({row} bytes)"
+            )
+        try:
+            arrays.append(reader(str(f), conf.dtype, conf.dsize))
+        except (OSError, ValueError) as e:
+            raise InputError(f, f"unreadable: {e}") from e
+    kps, descs = arrays
     if len(kps) != len(descs):
         raise InputError(desc_file, f"{len(descs)} descriptors but {len(kps)} keypoints in {kp_file}")
-    if np.issubdtype(descs.dtype, np.floating) and not _all_finite(descs):
-        raise InputError(desc_file, "descriptors contain NaN or infinite values")
+    for f, a, what in ((kp_file, kps, "keypoints"), (desc_file, descs, "descriptors")):
+        if np.issubdtype(a.dtype, np.floating) and not _all_finite(a):
+            raise InputError(f, f"{what} contain NaN or infinite values")
     return kps, descs
+
+
+def check_observed_keypoints(path, name, rows, n_keypoints, kp_file):
+    """An InputError naming the observations.txt of the kapture ``path`` if some of ``rows``, the
+    keypoints (sorted, >= 0: read_observations) its observations name in image ``name``, is not
+    among the ``n_keypoints`` of its file ``kp_file``."""
+    if len(rows) and rows[-1] >= n_keypoints:
+        bad = int(rows[np.searchsorted(rows, n_keypoints)])  # the first missing
+        raise InputError(
+            Path(path) / "reconstruction" / "observations.txt",
+            f"keypoint {bad} of image {name!r} does not exist ({n_keypoints} keypoints in {kp_file})",
+        )
+
+
+def check_range(descs, dtype, desc_file):
+    """An InputError if some of ``descs`` would be infinite in ``dtype`` (float32 descriptors are
+    kept as float16 by default, whose largest value is 65504)."""
+    limit = np.finfo(dtype).max
+    source = np.finfo(descs.dtype) if np.issubdtype(descs.dtype, np.floating) else np.iinfo(descs.dtype)
+    # max and min: two passes and no temporary; skipped when every value of the source type fits
+    if len(descs) and (source.max > limit or source.min < -limit) and (descs.max() > limit or descs.min() < -limit):
+        raise InputError(desc_file, f"descriptor values beyond {np.dtype(dtype).name}'s range (largest {limit:g})")
 
 
 def _all_finite(a):
@@ -298,7 +468,7 @@ def _read_features(kd, path, images, image, keypoint, keypoints_type, descriptor
     kconf = kd.keypoints[keypoints_type]
     dconf = kd.descriptors[descriptors_type]
     xy = np.empty((len(image), 2), dtype=np.float32)
-    desc = np.empty((len(image), dconf.dsize), dtype=dtype)
+    desc = None  # allocated once a file has shown that dsize fits the data (a damaged dsize may not)
     bounds = np.searchsorted(image, np.arange(len(images.names) + 1))
     for i, name in enumerate(images.names):
         lo, hi = bounds[i], bounds[i + 1]
@@ -311,21 +481,68 @@ def _read_features(kd, path, images, image, keypoint, keypoints_type, descriptor
         kps, descs = read_image_features(kp_file, desc_file, kconf, dconf, name)
         images.n_keypoints[i] = len(kps)
         rows = keypoint[lo:hi]
-        if hi > lo and (rows.max() >= len(kps) or rows.min() < 0):
-            bad = int(rows[(rows >= len(kps)) | (rows < 0)][0])
-            raise InputError(
-                Path(path) / "reconstruction" / "observations.txt",
-                f"keypoint {bad} of image {name!r} does not exist ({len(kps)} keypoints in {kp_file})",
-            )
+        check_observed_keypoints(path, name, rows, len(kps), kp_file)
         xy[lo:hi] = kps[rows, :2]
-        desc[lo:hi] = descs[rows]
-    return xy, desc
+        chunk = descs[rows]
+        check_range(chunk, dtype, desc_file)
+        if desc is None:
+            desc = np.empty((len(image), dconf.dsize), dtype=dtype)
+        desc[lo:hi] = chunk
+    return xy, np.empty((0, dconf.dsize), dtype=dtype) if desc is None else desc
 
 
-def _observed_features(kd, path, images, n_points, keypoints_type, descriptor_dtype):
+def read_map_kapture(path):
+    """(kapture, ImageSet, (N_p, 3) point positions) of the SfM map at ``path``, checked: it is
+    a kapture kapture can read, with images, points3d, finite point positions and finite poses.
+    Every command that reads a map (graph, sparsify, localize, evaluate) starts here."""
+    kd = read_kapture(path)
+    points_file = Path(path) / "reconstruction" / "points3d.txt"
+    if kd.points3d is None or len(kd.points3d) == 0:
+        raise InputError(points_file, "the map has no points3d")
+    xyz = np.asarray(kd.points3d[:, :3], dtype=np.float64)
+    if not _all_finite(xyz):
+        raise InputError(points_file, "points3d contain NaN or infinite coordinates")
+    return kd, image_set(kd, path), xyz
+
+
+def read_map_observations(kd, path, images, n_points, keypoints_type=None, posed=True):
+    """((keypoints type, descriptors type), (point, image, keypoint)) of a map read by
+    read_map_kapture: read_observations' checks, one point per keypoint, and every observing
+    image with feature files (kapture lists those it finds) and, if ``posed`` (a map's images
+    are; localized queries need not be), a pose."""
+    types = feature_types(kd, path, keypoints_type)
+    point, image, keypoint = read_observations(path, types[0], images.names, n_points)
+    check_one_point_per_keypoint(path, images.names, point, image, keypoint)
+    check_observing_images(kd, path, images, image, types, posed)
+    return types, (point, image, keypoint)
+
+
+def check_observing_images(kd, path, images, image, types, posed):
+    """The images of the observations ``image`` (indices into ``images``, sorted) have feature
+    files of ``types`` and, if ``posed``, a pose: else an InputError naming the first."""
+    observing = image[np.flatnonzero(np.diff(image, prepend=-1))]  # unique, as image is sorted
+    if posed:
+        unposed = observing[np.isnan(images.center[observing, 0])]
+        if len(unposed):
+            raise InputError(
+                Path(path) / "sensors" / "trajectories.txt",
+                f"image {images.names[unposed[0]]!r} observes points but has no pose (an SfM map's images have one)",
+            )
+    for kind, ftype, features in ((kapture.Keypoints, types[0], kd.keypoints),
+                                  (kapture.Descriptors, types[1], kd.descriptors)):  # fmt: skip
+        have = features[ftype]
+        missing = [i for i in observing.tolist() if images.names[i] not in have]
+        if missing:
+            name = images.names[missing[0]]
+            what = FEATURE_KINDS[kind]
+            raise InputError(get_features_fullpath(kind, ftype, str(path), name),
+                             f"missing, but observations name {what} of image {name!r}")  # fmt: skip
+
+
+def _observed_features(kd, path, images, n_points, keypoints_type, descriptor_dtype, posed):
     """The observations of ``path`` with their keypoints' positions and descriptors."""
-    keypoints_type, descriptors_type = feature_types(kd, path, keypoints_type)
-    point, image, keypoint = read_observations(path, keypoints_type, images.names, n_points)
+    types, (point, image, keypoint) = read_map_observations(kd, path, images, n_points, keypoints_type, posed)
+    keypoints_type, descriptors_type = types
     xy, desc = _read_features(
         kd, path, images, image, keypoint, keypoints_type, descriptors_type, DESCRIPTOR_DTYPES[descriptor_dtype]
     )
@@ -334,16 +551,9 @@ def _observed_features(kd, path, images, n_points, keypoints_type, descriptor_dt
 
 def load_map(path, keypoints_type: Optional[str] = None, descriptor_dtype: str = "float16") -> KaptureMap:
     """Load a kapture SfM map: images, poses, points3d, and the keypoints observing them."""
-    kd = read_kapture(path)
-    points_file = Path(path) / "reconstruction" / "points3d.txt"
-    if kd.points3d is None or len(kd.points3d) == 0:
-        raise InputError(points_file, "the map has no points3d")
-    xyz = np.asarray(kd.points3d[:, :3], dtype=np.float64)
-    if not np.isfinite(xyz).all():
-        raise InputError(points_file, "points3d contain NaN or infinite coordinates")
-    images = image_set(kd, path)
+    kd, images, xyz = read_map_kapture(path)
     obs, keypoints_type, descriptors_type = _observed_features(
-        kd, path, images, len(xyz), keypoints_type, descriptor_dtype
+        kd, path, images, len(xyz), keypoints_type, descriptor_dtype, posed=True
     )
     logger.info("map %s: %d images, %d points, %d observations", path, len(images.names), len(xyz), len(obs.point))
     return KaptureMap(
@@ -363,7 +573,7 @@ def load_localized_queries(
     """Load query images and their inlier 2D-3D matches to the map (map point ids)."""
     kd = read_kapture(path)
     images = image_set(kd, path)
-    obs, _, _ = _observed_features(kd, path, images, n_map_points, keypoints_type, descriptor_dtype)
+    obs, _, _ = _observed_features(kd, path, images, n_map_points, keypoints_type, descriptor_dtype, posed=False)
     logger.info("queries %s: %d images, %d 2D-3D matches", path, len(images.names), len(obs.point))
     return LocalizedQueries(str(Path(path).absolute()), images, obs)
 

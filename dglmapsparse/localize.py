@@ -20,9 +20,9 @@ sparse maps it finds more poses: recall +0.007 on a paper-size slice sparsified 
 0.03) by which ``fast`` should follow ``kapture``; so it is an option, not the default (see
 experiments/bench_localize.py and tests/test_poselib.py).
 
-``dglmapsparse localize`` writes a *localized query kapture*: the queries, their estimated poses
-and, for ``fast``, ``reconstruction/observations.txt`` with each query's inlier 2D-3D matches (map
-point ids) and the query features — what ``graph --queries`` reads for labels and ILP(query).
+``dglmapsparse localize`` writes a *localized query kapture*: the queries, their estimated poses,
+``reconstruction/observations.txt`` with each query's inlier 2D-3D matches (map point ids) and the
+query features — what ``graph --queries`` reads for labels and ILP(query).
 """
 
 import argparse
@@ -47,15 +47,19 @@ from kapture.io.features import (
 
 from .io_utils import InputError, atomic_dir, run_tool, script_path
 from .kapture_io import (
+    check_observed_keypoints,
+    check_range,
+    feature_config,
     feature_files,
     feature_types,
-    image_set,
+    pose_centers,
     read_image_features,
     read_kapture,
-    read_observations,
+    read_map_kapture,
+    read_map_observations,
     write_kapture,
 )
-from .pairs import read_pairs, write_pairs
+from .pairs import MAX_UNKNOWN_SHARE, read_pairs, write_pairs
 
 logger = logging.getLogger(__name__)
 
@@ -87,7 +91,7 @@ class Localization:
     poses: Dict[str, kapture.PoseTransform]  # world-to-camera, localized queries only
     n_matches: Dict[str, int]  # 2D-3D correspondences given to RANSAC
     n_inliers: Dict[str, int]
-    inliers: Optional[dict] = None  # fast only: {"query", "keypoint", "point"} arrays
+    inliers: Optional[dict] = None  # {"query", "keypoint", "point"} arrays of the inlier 2D-3D matches
     seconds: float = 0.0
     info: dict = field(default_factory=dict)
 
@@ -115,15 +119,12 @@ class MapIndex:
 
 
 def read_map(map_dir) -> MapIndex:
+    """The map, with the checks every command makes of one (kapture_io.read_map_kapture,
+    read_map_observations); feature files are read later, for the paired images only."""
     map_dir = Path(map_dir)
-    kd = read_kapture(map_dir)
-    if kd.points3d is None or len(kd.points3d) == 0:
-        raise InputError(map_dir / "reconstruction" / "points3d.txt", "the map has no points3d")
-    types = feature_types(kd, map_dir, None)
-    names = image_set(kd, map_dir).names
-    point, image, keypoint = read_observations(map_dir, types[0], names, len(kd.points3d))
-    xyz = np.asarray(kd.points3d[:, :3], dtype=np.float64)
-    return MapIndex(map_dir, kd, names, xyz, point, image, keypoint, types)
+    kd, images, xyz = read_map_kapture(map_dir)
+    types, (point, image, keypoint) = read_map_observations(kd, map_dir, images, len(xyz))
+    return MapIndex(map_dir, kd, images.names, xyz, point, image, keypoint, types)
 
 
 def _read_map_features(m: MapIndex, images):
@@ -135,16 +136,17 @@ def _read_map_features(m: MapIndex, images):
     descs, points = [], []
     for i in images:
         name = m.names[i]
-        if name not in kconf:
+        if name not in kconf:  # no keypoints, and no observations (read_map checked)
             descs.append(np.zeros((0, dconf.dsize), np.float32)), points.append(np.zeros(0, np.int64))
             continue
         path = get_descriptors_fullpath(m.feature_types[1], str(m.path), name)
         kp_path = get_keypoints_fullpath(m.feature_types[0], str(m.path), name)
-        d = np.asarray(read_image_features(kp_path, path, kconf, dconf, name)[1], dtype=np.float32)
+        d = read_image_features(kp_path, path, kconf, dconf, name)[1]
+        check_range(d, np.float32, path)
+        d = np.asarray(d, dtype=np.float32)
         p = np.full(len(d), -1, dtype=np.int64)
         lo, hi = bounds[i], bounds[i + 1]
-        if hi > lo and m.obs_keypoint[hi - 1] >= len(d):
-            raise InputError(path, f"{len(d)} descriptors, but observations name keypoint {m.obs_keypoint[hi - 1]}")
+        check_observed_keypoints(m.path, name, m.obs_keypoint[lo:hi], len(d), kp_path)
         p[m.obs_keypoint[lo:hi]] = m.obs_point[lo:hi]
         descs.append(d), points.append(p)
     return descs, points
@@ -180,6 +182,7 @@ def read_queries(query_dir, map_feature_types, keypoints=None, descriptors=None,
         if unknown:
             raise InputError(query_dir / "sensors" / "records_camera.txt", f"no images of sensor(s) {unknown}")
         records = [r for r in records if r[1] in set(sensors)]
+    pose_centers(kd, query_dir, records)  # evaluate's ground truth, if any, must be whole and finite
     if keypoints or descriptors:
         if not (keypoints and descriptors):
             raise InputError(query_dir, "give both --keypoints and --descriptors for the queries")
@@ -204,13 +207,14 @@ def read_queries(query_dir, map_feature_types, keypoints=None, descriptors=None,
 
 
 def _read_query_features(q: Queries):
-    kconf = kcsv.keypoints_config_from_file(str(q.keypoints_dir / "keypoints.txt"))
-    dconf = kcsv.descriptors_config_from_file(str(q.descriptors_dir / "descriptors.txt"))
+    kconf = feature_config(kapture.Keypoints, q.keypoints_dir / "keypoints.txt")
+    dconf = feature_config(kapture.Descriptors, q.descriptors_dir / "descriptors.txt")
     xy, desc = [], []
     for name in q.names:
         kp_file = feature_files(kapture.Keypoints, q.keypoints_dir, name)
         desc_file = feature_files(kapture.Descriptors, q.descriptors_dir, name)
         k, d = read_image_features(kp_file, desc_file, kconf, dconf, f"query {name}")
+        check_range(d, np.float32, desc_file)
         xy.append(np.asarray(k[:, :2], dtype=np.float64))
         desc.append(np.asarray(d, dtype=np.float32))
     return xy, desc
@@ -480,23 +484,90 @@ def poses_agree(a, b, names, max_position=0.05, max_rotation_deg=0.5):
     return agree
 
 
-def localize_kapture(map_dir, q: Queries, pairs, work, conf: LocalizeConfig, map_with_features) -> Localization:
+def write_query_kapture(out, q: Queries):
+    """The queries as kapture-localization's scripts get them: a kapture of their sensors, rigs,
+    records and features (copied inside it, under the map's type names, as the merge needs), and
+    no poses: kapture_merge.py carries every pose of its inputs into the merged map, where the
+    ground truth of the queries being localized has no place (even a query kapture holding its
+    own features is not passed as it is)."""
+    base = kapture.Kapture(sensors=q.kd.sensors, rigs=q.kd.rigs, records_camera=q.kd.records_camera)
+    write_kapture(out, base, q.names, q.keypoints_dir, q.descriptors_dir, feature_types=q.feature_types)
+    return Path(out)
+
+
+class _Ids:
+    """Stands in for a keypoint or a point array whose row ``i`` reads (i, i, i): given it,
+    kapture-localization's get_correspondences returns, as 2D and 3D coordinates, the query
+    keypoint and map point ids of the correspondences it keeps, in its order."""
+
+    def __getitem__(self, i):
+        return (i, i, i)
+
+
+def kapture_inliers(merged, pairs_file, pairs, m: MapIndex, q: Queries, reports) -> dict:
+    """The kapture localizer's inlier 2D-3D matches, laid out as the fast localizer's: {"query",
+    "keypoint", "point"} arrays, by query in ``q.names`` order.
+
+    kapture_pycolmap_localize.py's detailed report (``reports``: {query index: its json}) gives
+    RANSAC's inliers as indices into the correspondences it posed (``num_inliers``; ``inliers``,
+    the mask, is written as numpy's text, elided beyond 1000 entries), and not the correspondences.
+    They come from kapture-localization's own get_correspondences, called as the script calls it
+    (same matches, pairs in file order, the map's observations, its default strategies, which
+    localize_kapture keeps), with _Ids for the query keypoints and the points3d.
+    """
+    from types import SimpleNamespace
+
+    from kapture_localization.localization.correspondences import get_correspondences
+    from kapture_localization.localization.DuplicateCorrespondencesStrategy import DuplicateCorrespondencesStrategy
+    from kapture_localization.localization.RerankCorrespondencesStrategy import RerankCorrespondencesStrategy
+
+    ktype = q.keypoints_type
+    # the script's point_id_from_obs ({(map image, keypoint): point}), from the map's observations
+    # (the merged kapture's: the queries bring none), for the paired map images only
+    index = {name: i for i, name in enumerate(m.names)}
+    paired = [index[name] for name in {other for ms in pairs.values() for other in ms}]
+    rows = np.flatnonzero(np.isin(m.obs_image, paired))
+    image_of = np.asarray(m.names, dtype=object)[m.obs_image[rows]].tolist()
+    point_id_from_obs = dict(zip(zip(image_of, m.obs_keypoint[rows].tolist()), m.obs_point[rows].tolist()))
+    found = {key: [np.zeros(0, dtype=np.int64)] for key in ("query", "keypoint", "point")}
+    skip = [t for t in kcsv.KAPTURE_LOADABLE_TYPES if t not in (kapture.RecordsCamera, kapture.Matches)]
+    with kcsv.get_all_tar_handlers(str(merged)) as tar_handlers:
+        kd = kcsv.kapture_from_dir(str(merged), str(pairs_file), skip, tar_handlers)
+        kd.matches[ktype].normalize()
+        ids = _Ids()
+        view = SimpleNamespace(matches=kd.matches, points3d=ids)  # all get_correspondences reads of it
+        for qi, (path, detail) in sorted(reports.items()):
+            name = q.names[qi]
+            kps, _, pts, _ = get_correspondences(view, ktype, str(merged), tar_handlers, name, pairs[name],
+                                                 point_id_from_obs, ids, None, DuplicateCorrespondencesStrategy.ignore,
+                                                 RerankCorrespondencesStrategy.none)  # fmt: skip
+            if len(pts) != detail["num_correspondences"]:
+                raise RuntimeError(
+                    f"{path}: {detail['num_correspondences']} correspondences posed, "
+                    f"but get_correspondences gives {len(pts)}: did the pipeline's options change?"
+                )
+            inl = np.asarray(detail["num_inliers"], dtype=np.int64)
+            found["query"].append(np.full(len(inl), qi, dtype=np.int64))
+            found["keypoint"].append(np.asarray(kps, dtype=np.int64).reshape(-1, 2)[inl, 0])
+            found["point"].append(np.asarray(pts, dtype=np.int64).reshape(-1, 3)[inl, 0])
+    return {key: np.concatenate(parts) for key, parts in found.items()}
+
+
+def localize_kapture(m: MapIndex, q: Queries, pairs, work, conf: LocalizeConfig) -> Localization:
     """kapture-localization's pycolmap pipeline, each step a subprocess; ``work`` is scratch space."""
     t0 = time.time()
     work.mkdir(parents=True, exist_ok=True)
     log = work / "pipeline.log"
-    query_dir = q.path
-    if not q.has_own_features:
-        # the pipeline needs the query features inside the query kapture, under the map's type name
-        query_dir = work / "query"
-        write_kapture(query_dir, q.kd, q.names, q.keypoints_dir, q.descriptors_dir, feature_types=q.feature_types)
+    query_dir = write_query_kapture(work / "query", q)
     # kapture_pycolmap_localize.py stops on a pair whose map image has no features (a sparsified
     # map leaves some images without keypoints): such pairs cannot give a match, so drop them
-    kept = {name: [m for m in ms if m in map_with_features] for name, ms in pairs.items()}
-    pairs_file = write_pairs(work / "pairs.txt", {k: v for k, v in kept.items() if v})
+    with_features = m.with_features
+    kept = {name: [other for other in ms if other in with_features] for name, ms in pairs.items()}
+    kept = {name: ms for name, ms in kept.items() if ms}
+    pairs_file = write_pairs(work / "pairs.txt", kept)
     merged, localized = work / "merged", work / "localized"
     py = sys.executable
-    run_tool([py, script_path("kapture_merge.py"), "-v", "info", "-i", Path(map_dir).absolute(), query_dir,
+    run_tool([py, script_path("kapture_merge.py"), "-v", "info", "-i", m.path.absolute(), query_dir,
               "-o", merged, "--image_transfer", "skip"], log)  # fmt: skip
     run_tool([py, script_path("kapture_compute_matches.py"), "-v", "info", "-i", merged,
               "--pairsfile-path", pairs_file], log)  # fmt: skip
@@ -506,17 +577,19 @@ def localize_kapture(map_dir, q: Queries, pairs, work, conf: LocalizeConfig, map
               "--max-num-iterations", conf.max_num_trials, "--write-detailed-report"], log)  # fmt: skip
     estimated = kcsv.trajectories_from_file(str(localized / "sensors" / "trajectories.txt"))
     records = {r[2]: (r[0], r[1]) for r in kapture.flatten(q.kd.records_camera)}
-    poses, n_matches, n_inliers = {}, {}, {}
-    for name in q.names:
+    poses, n_matches, n_inliers, reports = {}, {}, {}, {}
+    for qi, name in enumerate(q.names):
         n_matches[name] = n_inliers[name] = 0
+        report = localized / "pycolmap_cache" / f"{name}.json"
         if records[name] in estimated:
             poses[name] = estimated[records[name]]
-        report = localized / "pycolmap_cache" / f"{name}.json"
-        if report.is_file():
-            detail = json.loads(report.read_text())
-            n_matches[name] = int(detail["num_correspondences"])
-            n_inliers[name] = len(detail["num_inliers"])
-    return Localization(list(q.names), poses, n_matches, n_inliers, None, time.time() - t0, {"log": str(log)})
+            if not report.is_file():  # the script writes one for every pose, with --write-detailed-report
+                raise RuntimeError(f"{report}: missing, but {name} was localized; see {log}")
+            reports[qi] = (report, json.loads(report.read_text()))
+            n_matches[name] = int(reports[qi][1]["num_correspondences"])
+            n_inliers[name] = len(reports[qi][1]["num_inliers"])  # the inliers' indices, despite its name
+    inliers = kapture_inliers(merged, pairs_file, kept, m, q, reports)
+    return Localization(list(q.names), poses, n_matches, n_inliers, inliers, time.time() - t0, {"log": str(log)})
 
 
 def localize(
@@ -529,23 +602,29 @@ def localize(
     conf=None,
     work=None,
     sensors=None,
+    allow_unknown_pairs=False,
 ):
-    """Localize the queries of ``query_dir`` on the kapture map ``map_dir``; returns a Localization."""
+    """Localize the queries of ``query_dir`` on the kapture map ``map_dir``; returns a Localization.
+    A pairs file naming more than a few images that neither kapture holds is refused unless
+    ``allow_unknown_pairs`` (see pairs.read_pairs)."""
     if localizer not in LOCALIZERS:
         raise InputError(localizer, f"unknown localizer; choose from {LOCALIZERS}")
     conf = conf or LocalizeConfig()
     m = read_map(map_dir)
     q = read_queries(query_dir, m.feature_types, keypoints, descriptors, sensors)
-    pairs = read_pairs(pairs_file, q.names, m.names)
+    # every query image is known, not only those of ``sensors``: pairs of the other cameras'
+    # queries are rightly in the file; the map's names are all its records, sparsified or not
+    every_query = [name for _, _, name in kapture.flatten(q.kd.records_camera)]
+    pairs = read_pairs(pairs_file, q.names, m.names, every_query + list(m.names), allow_unknown_pairs)
     if localizer == "fast":
         return localize_fast(m, q, pairs, conf), m, q
     if work is None:
         raise ValueError("the kapture localizer needs a work folder")
-    return localize_kapture(map_dir, q, pairs, Path(work), conf, m.with_features), m, q
+    return localize_kapture(m, q, pairs, Path(work), conf), m, q
 
 
 def write_localized(out, loc: Localization, q: Queries, with_observations=True):
-    """A localized query kapture: the queries, estimated poses and (fast) inlier 2D-3D matches."""
+    """A localized query kapture: the queries, estimated poses and inlier 2D-3D matches."""
     base = kapture.Kapture(sensors=q.kd.sensors, rigs=q.kd.rigs, records_camera=q.kd.records_camera)
     records = {r[2]: (r[0], r[1]) for r in kapture.flatten(q.kd.records_camera)}
     base.trajectories = kapture.Trajectories()
@@ -563,12 +642,14 @@ def write_localized(out, loc: Localization, q: Queries, with_observations=True):
 
 
 def main(
-    map_dir, query_dir, pairs_file, out, localizer="fast", keypoints=None, descriptors=None, conf=None, sensors=None
-):
+    map_dir, query_dir, pairs_file, out, localizer="fast", keypoints=None, descriptors=None, conf=None, sensors=None,
+    allow_unknown_pairs=False,
+):  # fmt: skip
     with atomic_dir(out) as tmp:
         loc, _, q = localize(
-            map_dir, query_dir, pairs_file, localizer, keypoints, descriptors, conf, tmp / "work", sensors
-        )
+            map_dir, query_dir, pairs_file, localizer, keypoints, descriptors, conf, tmp / "work", sensors,
+            allow_unknown_pairs,
+        )  # fmt: skip
         shutil.rmtree(tmp / "work", ignore_errors=True)
         write_localized(tmp, loc, q)
     how = localizer if localizer == "kapture" else f"{localizer}, {loc.info['ransac']} RANSAC"
@@ -584,6 +665,12 @@ def add_localizer_arguments(parser: argparse.ArgumentParser):
     parser.add_argument("--keypoints", help="query keypoints folder, when the query kapture has no features")
     parser.add_argument("--descriptors", help="query descriptors folder, when the query kapture has no features")
     parser.add_argument("--query-sensors", help="comma-separated cameras: localize only their query images")
+    parser.add_argument(
+        "--allow-unknown-pairs",
+        action="store_true",
+        help="drop pairs naming an image in neither kapture even when they are more than "
+        f"{MAX_UNKNOWN_SHARE:.0%}% of the file (default: refuse the file)",  # %%: argparse formats help
+    )
     parser.add_argument("--max-error", type=float, default=LocalizeConfig.max_error, help="RANSAC threshold, px")
     parser.add_argument(
         "--max-trials",
@@ -617,4 +704,7 @@ def config(args):
 def run(args):
     conf = config(args)
     sensors = args.query_sensors.split(",") if args.query_sensors else None
-    main(args.map, args.query, args.pairs, args.out, args.localizer, args.keypoints, args.descriptors, conf, sensors)
+    main(
+        args.map, args.query, args.pairs, args.out, args.localizer, args.keypoints, args.descriptors, conf, sensors,
+        args.allow_unknown_pairs,
+    )  # fmt: skip

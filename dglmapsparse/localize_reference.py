@@ -32,6 +32,25 @@ class LocalizeConfig:
     colmap_config: int = 2  # kapture_pipeline_localize.py --config, as in the tutorial
 
 
+def map_point_rows(point_ids, colmap_ids, ids_file):
+    """The map's kapture point ids (rows of ``ids_file``, colmap/point3d_ids.txt: the COLMAP id of
+    each map point, ascending as ``triangulate`` writes it) of the COLMAP point ids ``colmap_ids``.
+    An id the file lacks (a map whose COLMAP model and kapture disagree) is an InputError: a bare
+    searchsorted would give it a neighbouring point's row."""
+    point_ids, colmap_ids = np.asarray(point_ids, dtype=np.int64), np.asarray(colmap_ids, dtype=np.int64)
+    if np.any(point_ids[1:] <= point_ids[:-1]):
+        raise InputError(ids_file, "COLMAP point ids are not strictly ascending")
+    rows = np.minimum(np.searchsorted(point_ids, colmap_ids), max(len(point_ids) - 1, 0))
+    missing = colmap_ids[point_ids[rows] != colmap_ids] if len(point_ids) else colmap_ids
+    if len(missing):
+        raise InputError(
+            ids_file,
+            f"{len(missing)} COLMAP point id(s) of the localized queries are not the map's (first: {missing[0]}): "
+            "rebuild the map with `dglmapsparse triangulate`",
+        )
+    return rows
+
+
 def main(
     map_dir, query, out, keypoints, descriptors, global_features=None, pairs=None, conf: Optional[LocalizeConfig] = None
 ):
@@ -47,7 +66,8 @@ def main(
     if not global_features and not pairs:
         raise InputError(query, "need --global-features or --pairs to choose image pairs")
     base = read_structure(query)
-    point_ids = np.loadtxt(colmap_map / "point3d_ids.txt", dtype=np.int64, ndmin=1)
+    ids_file = colmap_map / "point3d_ids.txt"
+    point_ids = np.loadtxt(ids_file, dtype=np.int64, ndmin=1)
     with atomic_dir(out) as tmp:
         work = tmp / "localize"
         work.mkdir()
@@ -101,10 +121,10 @@ def main(
             if image.name not in query_names or not image.registered:
                 continue
             n_localized += 1
-            for idx, p2d in enumerate(image.points2D):
-                if p2d.has_point3D():
-                    row = int(np.searchsorted(point_ids, p2d.point3D_id))
-                    observations.add(row, kp_type, image.name, idx)
+            seen = [(idx, p2d.point3D_id) for idx, p2d in enumerate(image.points2D) if p2d.has_point3D()]
+            idx, colmap_ids = np.array(seen, dtype=np.int64).reshape(-1, 2).T
+            for k, row in zip(idx.tolist(), map_point_rows(point_ids, colmap_ids, ids_file).tolist()):
+                observations.add(row, kp_type, image.name, k)
         recovered = work / "kapture_localized_recover" / "sensors" / "trajectories.txt"
         estimated = kcsv.trajectories_from_file(str(recovered)) if recovered.is_file() else kapture.Trajectories()
         poses = kapture.Trajectories()

@@ -8,6 +8,7 @@ kapture-localization tutorial) covering map and query images, or inside each kap
 """
 
 import argparse
+import logging
 from pathlib import Path
 
 import kapture
@@ -17,32 +18,65 @@ import numpy as np
 from .io_utils import InputError, atomic_file
 from .kapture_io import feature_files, read_structure
 
+logger = logging.getLogger(__name__)
 
-def read_pairs(path, query_names, map_names):
-    """{query image: [map images, in file order]} for the queries and map images we know."""
+
+# A pairs file made for other kaptures (a stale or mistyped one) may still join some images, and
+# dropping its other pairs silently would only lower recall: a larger share of unknown pairs is refused
+MAX_UNKNOWN_SHARE = 0.01
+
+
+def read_pairs(path, query_names, map_names, known_names=None, allow_unknown=False):
+    """{query image: [map images, in file order]} for the queries and map images we know.
+
+    ``known_names``: every image the file may rightly name (the whole query kapture's and the
+    map's; ``query_names`` may be a subset, e.g. one camera's queries). A pair naming any other
+    image is unknown: their number is reported on stderr, and more than MAX_UNKNOWN_SHARE of the
+    pairs is an InputError unless ``allow_unknown``. Without ``known_names`` unknown pairs are not
+    looked for (callers that restrict ``query_names`` would see the other queries' pairs as
+    unknown). A file joining no query to a map image is an InputError in any case.
+    """
     path = Path(path)
     if not path.is_file():
         raise InputError(path, "no such pairs file")
     queries, maps = set(query_names), set(map_names)
+    known = None if known_names is None else set(known_names) | queries | maps
     pairs = {}
+    n_rows, unknown = 0, []
     with open(path) as f:
         for row in kcsv.table_from_file(f):
             if len(row) < 2:
                 raise InputError(path, f"a line has {len(row)} field(s), expected: query_image, map_image[, score]")
+            n_rows += 1
             query, other = row[0], row[1]
+            if known is not None and (query not in known or other not in known):
+                unknown.append(query if query not in known else other)
+                continue
             if query not in queries and other in queries:  # kapture pairs files are not ordered
                 query, other = other, query
             if query in queries and other in maps:
                 pairs.setdefault(query, []).append(other)
-    if not pairs:
-        raise InputError(path, "no pair joins a query image to a map image")
+    what = ""
+    if unknown:
+        what = (
+            f"{len(unknown)} of {n_rows} pairs ({len(unknown) / n_rows:.1%}) name an image in neither the query "
+            f"kapture nor the map (first: {unknown[0]!r})"
+        )
+    if not pairs:  # with or without unknown pairs, nothing to localize with
+        raise InputError(path, "no pair joins a query image to a map image" + (f"; {what}" if what else ""))
+    if unknown:
+        if len(unknown) > MAX_UNKNOWN_SHARE * n_rows and not allow_unknown:
+            raise InputError(path, f"{what}: wrong pairs file? --allow-unknown-pairs drops them")
+        logger.warning(f"{path}: {what}; dropped")
     return pairs
 
 
-def has_near_pair(path, query_centre, map_centre, radius):
+def has_near_pair(path, query_centre, map_centre, radius, allow_unknown=False):
     """{query: whether one of its paired map images lies within ``radius`` m of it}, for every
-    query of ``query_centre`` ({name: centre}); retrieval's success, for analysis and reports."""
-    found = read_pairs(path, query_centre, map_centre)
+    query of ``query_centre`` ({name: centre}); retrieval's success, for analysis and reports.
+    ``query_centre`` and ``map_centre`` hold every image of their kapture: a pair naming another
+    image is unknown (see read_pairs)."""
+    found = read_pairs(path, query_centre, map_centre, set(query_centre) | set(map_centre), allow_unknown)
     return {
         q: any(np.linalg.norm(map_centre[m] - c) <= radius for m in found.get(q, [])) for q, c in query_centre.items()
     }

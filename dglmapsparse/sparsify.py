@@ -28,8 +28,14 @@ from kapture.io.features import (
     image_keypoints_to_file,
 )
 
-from .io_utils import InputError, atomic_dir, atomic_file
-from .kapture_io import feature_subset, feature_types, image_set, read_image_features, read_kapture, read_observations
+from .io_utils import InputError, atomic_dir, atomic_file, map_fingerprint, to_json
+from .kapture_io import (
+    check_observed_keypoints,
+    feature_subset,
+    read_image_features,
+    read_map_kapture,
+    read_map_observations,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -45,6 +51,7 @@ class Selection:
     seed: Optional[int] = None
     n_map_points: Optional[int] = None  # size of the map it was made for, checked by sparsify
     info: dict = field(default_factory=dict)  # e.g. solver status, objective, gap
+    map_fingerprint: Optional[str] = None  # io_utils.map_fingerprint of that map, checked by sparsify
 
 
 def write_selection(path, sel: Selection):
@@ -56,11 +63,12 @@ def write_selection(path, sel: Selection):
         "seed": None if sel.seed is None else int(sel.seed),
         "n_map_points": None if sel.n_map_points is None else int(sel.n_map_points),
         "n_points": int(len(sel.points)),
+        "map_fingerprint": sel.map_fingerprint,
         "info": sel.info,
         "points": [int(p) for p in np.sort(np.asarray(sel.points))],
     }
     with atomic_file(path) as tmp:
-        tmp.write_text(json.dumps(doc) + "\n")
+        tmp.write_text(to_json(doc) + "\n")
     return Path(path)
 
 
@@ -87,10 +95,11 @@ def read_selection(path) -> Selection:
         seed=doc.get("seed"),
         n_map_points=doc.get("n_map_points"),
         info=doc.get("info") or {},
+        map_fingerprint=doc.get("map_fingerprint"),
     )
 
 
-def _check(sel: Selection, selection_path, map_path, n_points):
+def _check(sel: Selection, selection_path, map_path, n_points, fingerprint=None):
     if len(sel.points) == 0:
         raise InputError(selection_path, "selects no points: a map without points cannot localize anything")
     bad = sel.points[(sel.points < 0) | (sel.points >= n_points)]
@@ -102,6 +111,8 @@ def _check(sel: Selection, selection_path, map_path, n_points):
         raise InputError(
             selection_path, f"was made for a map of {sel.n_map_points} points, but {map_path} has {n_points}"
         )
+    if sel.map_fingerprint and fingerprint and sel.map_fingerprint != fingerprint:
+        raise InputError(selection_path, f"was made for another map than {map_path} (its point positions differ)")
 
 
 def _renumber(image, keypoint):
@@ -116,19 +127,18 @@ def _renumber(image, keypoint):
 def main(map_path, selection_path, out):
     map_path, out = Path(map_path), Path(out)
     sel = read_selection(selection_path)
-    kd = read_kapture(map_path)
-    if kd.points3d is None or len(kd.points3d) == 0:
-        raise InputError(map_path / "reconstruction" / "points3d.txt", "the map has no points3d")
+    kd, images, _ = read_map_kapture(map_path)  # the checks every command makes of a map
     n_points = len(kd.points3d)
-    _check(sel, selection_path, map_path, n_points)
-    keypoints_type, descriptors_type = feature_types(kd, map_path, None)
-    names = image_set(kd, map_path).names
-    point, image, keypoint = read_observations(map_path, keypoints_type, names, n_points)
+    _check(sel, selection_path, map_path, n_points, map_fingerprint(kd.points3d))
+    (keypoints_type, descriptors_type), (point, image, keypoint) = read_map_observations(kd, map_path, images, n_points)
+    names = images.names
 
     keep = np.zeros(n_points, dtype=bool)
     keep[sel.points] = True
     kept_obs = keep[point]
     point, image, keypoint = point[kept_obs], image[kept_obs], keypoint[kept_obs]
+    if len(point) == 0:  # a map with points but no keypoint cannot localize anything
+        raise InputError(selection_path, f"none of its {len(sel.points)} points is observed in {map_path}")
     new_point = np.searchsorted(sel.points, point)
     new_keypoint, kept_image, kept_keypoint = _renumber(image, keypoint)
     bounds = np.searchsorted(kept_image, np.arange(len(names) + 1))
@@ -142,10 +152,7 @@ def main(map_path, selection_path, out):
             src_kp = get_keypoints_fullpath(keypoints_type, str(map_path), name)
             src_desc = get_descriptors_fullpath(descriptors_type, str(map_path), name)
             kps, descs = read_image_features(src_kp, src_desc, kconf, dconf, name)
-            if rows[-1] >= len(kps):
-                raise InputError(
-                    src_desc, f"{len(descs)} descriptors and {len(kps)} keypoints; observations need {rows[-1] + 1}"
-                )
+            check_observed_keypoints(map_path, name, rows, len(kps), src_kp)
             dst_kp = Path(get_keypoints_fullpath(keypoints_type, str(tmp), name))
             dst_desc = Path(get_descriptors_fullpath(descriptors_type, str(tmp), name))
             dst_kp.parent.mkdir(parents=True, exist_ok=True)
@@ -181,7 +188,7 @@ def main(map_path, selection_path, out):
             "n_images": len(names),
             "n_images_with_keypoints": len(with_features),
         }
-        (tmp / PROVENANCE).write_text(json.dumps(provenance, indent=1) + "\n")
+        (tmp / PROVENANCE).write_text(to_json(provenance, indent=1) + "\n")
     print(
         f"{out}: {len(sel.points)} of {n_points} points, {len(new_point)} kpts, "
         f"{len(with_features)}/{len(names)} images with keypoints"
