@@ -612,6 +612,10 @@ def localize(
     conf = conf or LocalizeConfig()
     m = read_map(map_dir)
     q = read_queries(query_dir, m.feature_types, keypoints, descriptors, sensors)
+    q_desc = q.descriptors_dir / "descriptors.txt"
+    q_size, m_size = feature_config(kapture.Descriptors, q_desc).dsize, m.kd.descriptors[m.feature_types[1]].dsize
+    if q_size != m_size:  # they could not be matched
+        raise InputError(q_desc, f"{q_size}-D descriptors, but the map's are {m_size}-D")
     # every query image is known, not only those of ``sensors``: pairs of the other cameras'
     # queries are rightly in the file; the map's names are all its records, sparsified or not
     every_query = [name for _, _, name in kapture.flatten(q.kd.records_camera)]

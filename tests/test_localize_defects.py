@@ -156,3 +156,26 @@ def test_colmap_point_ids_missing_from_the_map_are_refused(tmp_path):
         assert e.value.path == str(ids_file) and f"(first: {first})" in e.value.problem, e.value
     with pytest.raises(InputError, match="not strictly ascending"):
         map_point_rows(np.array([3, 9, 5]), [5], ids_file)
+
+
+def test_query_descriptors_of_another_size_are_refused(synth_tiny, tmp_path, capsys):
+    """Matching needs the map's descriptor size: another one is a one-line error, not a torch traceback."""
+    import shutil
+
+    from dglmapsparse import cli
+
+    s = synth_tiny / "slice0"
+    query = tmp_path / "query"
+    shutil.copytree(s / "query", query)
+    folder = next((query / "reconstruction" / "descriptors").iterdir())
+    config = folder / "descriptors.txt"
+    lines = config.read_text().splitlines()
+    fields = [f.strip() for f in lines[-1].split(",")]
+    assert fields[2] == "128", fields
+    fields[2] = "64"
+    config.write_text("\n".join(lines[:-1] + [", ".join(fields)]) + "\n")
+    code = cli.main(["localize", "--map", str(s / "map"), "--query", str(query), "--pairs",
+                     str(s / "pairs_query_map.txt"), "--out", str(tmp_path / "out")])  # fmt: skip
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and f"{config}: 64-D descriptors, but the map's are 128-D" in err[0], err
+    assert not (tmp_path / "out").exists()
