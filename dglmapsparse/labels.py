@@ -32,18 +32,8 @@ def main(graph_dir, queries="train", n_desired=500, conf=None):
         with open(tmp, "wb") as f:
             np.savez(f, label=label, map_fingerprint=np.array(meta.get("map_fingerprint", "")))
     with atomic_file(f"{graph_dir}/{base}.json") as tmp:
-        tmp.write_text(
-            to_json(
-                dict(
-                    queries=queries,
-                    n_desired=n_desired,
-                    n_map_points=n_p,
-                    map_fingerprint=meta.get("map_fingerprint"),
-                    **info,
-                ),
-                indent=1,
-            )  # fmt: skip + "\n"
-        )
+        doc = dict(queries=queries, n_desired=n_desired, n_map_points=n_p, map_fingerprint=meta.get("map_fingerprint"))
+        tmp.write_text(to_json(dict(doc, **info), indent=1) + "\n")
     print(f"{graph_dir}/{base}.npz: {int(label.sum())} of {n_p} points labelled 1, gap {info['gap']:.2%}")
     return label, info
 
