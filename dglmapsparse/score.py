@@ -21,15 +21,16 @@ from .io_utils import InputError, atomic_file, to_json
 SCORES_FORMAT = "dglmapsparse-scores/1"
 
 
-def score_inputs(model, inputs):
-    """Every point's score from a map's ``scoring_inputs`` (see ``graph.load_scoring_inputs``)."""
+def score_inputs(model, inputs, checkpoint="--checkpoint"):
+    """Every point's score from a map's ``scoring_inputs`` (see ``graph.load_scoring_inputs``);
+    ``checkpoint`` names the model's file in errors."""
     from .model import score_points
 
     n_points, width = inputs["desc_sum"].shape
     if n_points == 0:
         raise InputError("--graph", "the map has no points to score")
     if width != model.in_width:
-        raise InputError("--checkpoint", f"a model of {model.in_width}-D descriptors; this map's are {width}-D")
+        raise InputError(checkpoint, f"a model of {model.in_width}-D descriptors; this map's are {width}-D")
     if inputs["knn"] is None:
         raise InputError("--graph", "its kNN relation has not k+1 in-edges per point: rebuild it with `graph`")
     return score_points(model, inputs["desc_sum"], inputs["knn"])
@@ -86,11 +87,8 @@ def main(graph_dir, checkpoint, out):
     model, doc = model_from_checkpoint(checkpoint)
     meta = load_meta(graph_dir)
     inputs = load_scoring_inputs(graph_dir)  # not the heterograph: scoring reads no keypoint
-    width = inputs["desc_sum"].shape[1]
-    if width != model.in_width:
-        raise InputError(checkpoint, f"a model of {model.in_width}-D descriptors; this map's are {width}-D")
     t = time.perf_counter()
-    scores = score_inputs(model, inputs)
+    scores = score_inputs(model, inputs, checkpoint)
     seconds = time.perf_counter() - t
     info = dict(graph=str(Path(graph_dir).absolute()), map=meta["map"], map_fingerprint=meta.get("map_fingerprint"),
                 checkpoint=str(Path(checkpoint).absolute()), epoch=doc["epoch"], n_map_points=len(scores),
