@@ -201,6 +201,8 @@ def _last_checkpoint(out):
 
 def main(graphs, out, val: Validation, conf: Optional[TrainConfig] = None, seed=0, resume=False, progress=True):
     """Train on ``graphs`` (graph folders with labels), validate on ``val``; returns the metrics."""
+    from tqdm import tqdm
+
     conf = conf or TrainConfig()
     out = Path(out)
     if conf.epochs < 1 or conf.images_per_step < 1 or conf.val_budget < 1:
@@ -219,7 +221,53 @@ def main(graphs, out, val: Validation, conf: Optional[TrainConfig] = None, seed=
     model = build(in_width, conf.model, seed)
     opt = torch.optim.AdamW(model.parameters(), lr=conf.lr, betas=tuple(conf.betas), weight_decay=conf.weight_decay)
     with run_lock(out, "training folder"):  # two trainings into one folder would mix checkpoints
-        return _train(model, opt, graphs, slices, val_inputs, out, val, conf, seed, resume, progress, in_width)
+        metrics, best, start = [], None, 0
+        last = _last_checkpoint(out) if resume else None
+        if last is not None:
+            doc = load_checkpoint(last)
+            if _resumable(doc["config"]) != _resumable(asdict(conf)) or doc["seed"] != seed:
+                raise InputError(last, "was written with another config or seed: not resuming it")
+            model.load_state_dict(doc["model"])
+            opt.load_state_dict(doc["optimizer"])
+            metrics, best, start = doc["metrics"], doc["best"], doc["epoch"] + 1
+            print(f"{out}: resuming after epoch {doc['epoch']}")
+        elif not resume and any(p.name != ".lock" for p in out.iterdir()):
+            raise InputError(out, "holds an earlier run: pass --resume to continue it, or choose another --out")
+        (out / "config.json").write_text(json.dumps(dict(config=asdict(conf), seed=seed, graphs=list(map(str, graphs)),
+                                                         val=asdict(val)), indent=1) + "\n")  # fmt: skip
+        for epoch in range(start, conf.epochs):
+            t0 = time.perf_counter()
+            model.train()
+            batches = epoch_batches(slices, epoch, seed, conf.images_per_step)
+            sums = np.zeros(3)
+            bar = tqdm(batches, desc=f"epoch {epoch + 1}/{conf.epochs}", disable=not progress, leave=False)
+            for k, images, sample_seed in bar:
+                loss, l_bce, l_kc = step_loss(model, slices[k], images, conf, sample_seed)
+                opt.zero_grad()
+                loss.backward()
+                opt.step()
+                sums += [float(loss), float(l_bce), float(l_kc)]
+                bar.set_postfix(L=f"{float(loss):.3f}", bce=f"{float(l_bce):.3f}", kc=f"{float(l_kc):.2f}")
+            train_s = time.perf_counter() - t0
+            v = validate(model, val_inputs, val, conf, seed)
+            mean = sums / len(batches)
+            val_s = time.perf_counter() - t0 - train_s
+            row = dict(epoch=epoch, loss=mean[0], bce=mean[1], kc=mean[2], train_seconds=round(train_s, 2),
+                       val_seconds=round(val_s, 2), **{f"val_{k}": x for k, x in v.items()})  # fmt: skip
+            metrics.append(row)
+            score = v["recall"][conf.val_threshold]
+            if best is None or score > best["score"]:
+                best = dict(epoch=epoch, score=score)
+                save_atomic(checkpoint_doc(model, opt, epoch, metrics, conf, seed, in_width, best), out / "best.pt")
+            ckpt = out / "checkpoints" / f"epoch_{epoch:03d}.pt"
+            save_atomic(checkpoint_doc(model, opt, epoch, metrics, conf, seed, in_width, best), ckpt)
+            write_metrics(out, metrics, best)
+            print(
+                f"epoch {epoch + 1}/{conf.epochs}: L {mean[0]:.4f} (bce {mean[1]:.4f}, kc {mean[2]:.3f}), "
+                f"val recall {' / '.join(f'{x:.3f}' for x in v['recall'].values())} at {v['n_kpts']} kpts, "
+                f"{v['n_above']} points > 0.1, {train_s:.1f} s + {val_s:.1f} s"
+            )
+        return metrics, best
 
 
 def _check_validation_map(val: Validation):
@@ -231,59 +279,6 @@ def _check_validation_map(val: Validation):
     expected = load_meta(val.graph).get("map_fingerprint")
     if expected and map_fingerprint(read_map_kapture(val.map)[2]) != expected:
         raise InputError(val.map, f"is not the map of the validation graph {val.graph} (its points differ)")
-
-
-def _train(model, opt, graphs, slices, val_inputs, out, val, conf, seed, resume, progress, in_width):
-    from tqdm import tqdm
-
-    metrics, best, start = [], None, 0
-    last = _last_checkpoint(out) if resume else None
-    if last is not None:
-        doc = load_checkpoint(last)
-        if _resumable(doc["config"]) != _resumable(asdict(conf)) or doc["seed"] != seed:
-            raise InputError(last, "was written with another config or seed: not resuming it")
-        model.load_state_dict(doc["model"])
-        opt.load_state_dict(doc["optimizer"])
-        metrics, best, start = doc["metrics"], doc["best"], doc["epoch"] + 1
-        print(f"{out}: resuming after epoch {doc['epoch']}")
-    elif not resume and any(p.name != ".lock" for p in out.iterdir()):
-        raise InputError(out, "holds an earlier run: pass --resume to continue it, or choose another --out")
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "config.json").write_text(json.dumps(dict(config=asdict(conf), seed=seed, graphs=list(map(str, graphs)),
-                                                     val=asdict(val)), indent=1) + "\n")  # fmt: skip
-    for epoch in range(start, conf.epochs):
-        t0 = time.perf_counter()
-        model.train()
-        batches = epoch_batches(slices, epoch, seed, conf.images_per_step)
-        sums = np.zeros(3)
-        bar = tqdm(batches, desc=f"epoch {epoch + 1}/{conf.epochs}", disable=not progress, leave=False)
-        for k, images, sample_seed in bar:
-            loss, l_bce, l_kc = step_loss(model, slices[k], images, conf, sample_seed)
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-            sums += [float(loss), float(l_bce), float(l_kc)]
-            bar.set_postfix(L=f"{float(loss):.3f}", bce=f"{float(l_bce):.3f}", kc=f"{float(l_kc):.2f}")
-        train_s = time.perf_counter() - t0
-        v = validate(model, val_inputs, val, conf, seed)
-        mean = sums / len(batches)
-        val_s = time.perf_counter() - t0 - train_s
-        row = dict(epoch=epoch, loss=mean[0], bce=mean[1], kc=mean[2], train_seconds=round(train_s, 2),
-                   val_seconds=round(val_s, 2), **{f"val_{k}": x for k, x in v.items()})  # fmt: skip
-        metrics.append(row)
-        score = v["recall"][conf.val_threshold]
-        if best is None or score > best["score"]:
-            best = dict(epoch=epoch, score=score)
-            save_atomic(checkpoint_doc(model, opt, epoch, metrics, conf, seed, in_width, best), out / "best.pt")
-        ckpt = out / "checkpoints" / f"epoch_{epoch:03d}.pt"
-        save_atomic(checkpoint_doc(model, opt, epoch, metrics, conf, seed, in_width, best), ckpt)
-        write_metrics(out, metrics, best)
-        print(
-            f"epoch {epoch + 1}/{conf.epochs}: L {mean[0]:.4f} (bce {mean[1]:.4f}, kc {mean[2]:.3f}), "
-            f"val recall {' / '.join(f'{x:.3f}' for x in v['recall'].values())} at {v['n_kpts']} kpts, "
-            f"{v['n_above']} points > 0.1, {train_s:.1f} s + {val_s:.1f} s"
-        )
-    return metrics, best
 
 
 def write_metrics(out, metrics, best):
