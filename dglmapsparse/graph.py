@@ -8,11 +8,13 @@ points, plus one self-loop per point for the GAT layer: the edges with src == ds
 ``rev_containing`` that the per-image sampler walks.
 
 Query-side data (localized queries' 2D-3D matches) never enters the heterograph: it is kept in
-``queries_<name>.npz`` beside it (``load_query_arrays``, ``query_image_counts``), because DGL's
+``queries_<name>.npz`` beside it (``load_query_arrays``), because DGL's
 samplers copy every node field of the graph into the blocks the GNN reads.
 
 Each map image has a ``split`` (0 train, 1 val, 2 test) from ``--split`` rules; images no rule
 names are ``UNASSIGNED`` (-1), and training refuses a graph without training images.
+
+May import: io_utils, kapture_io, schema.
 """
 
 import argparse
@@ -25,22 +27,23 @@ from typing import Dict, Optional
 import numpy as np
 
 from .io_utils import InputError, atomic_dir, map_fingerprint, save_npy, to_json
+from .schema import (
+    CONTAINING,
+    DESC_FILE,
+    GRAPH_FILE,
+    GRAPH_FORMAT,
+    KNN,
+    META_FILE,
+    REV_CONTAINING,
+    REV_VISIBILITY,
+    SCORING_FILES,
+    SPLITS,
+    UNASSIGNED,
+    VISIBILITY,
+    scoring_inputs,
+)
 
 logger = logging.getLogger(__name__)
-
-VISIBILITY = ("keypoint", "visibility", "point")
-REV_VISIBILITY = ("point", "rev_visibility", "keypoint")
-KNN = ("point", "knn", "point")
-CONTAINING = ("image", "containing", "keypoint")
-REV_CONTAINING = ("keypoint", "rev_containing", "image")
-SPLITS = ("train", "val", "test")
-UNASSIGNED = -1
-GRAPH_FILE, META_FILE = "graph.bin", "meta.json"
-# DGL's serializer takes 3 s for the paper slice's float16 descriptors that np.save writes in 0.4 s
-DESC_FILE = "keypoint_desc.npy"
-SCORING_FILES = {"desc_sum": "point_desc_sum.npy", "knn": "point_knn.npy"}  # model.scoring_inputs, once per map
-# 2: no query-derived field on the points, unassigned split -1; 3: descriptors and scoring inputs beside graph.bin
-GRAPH_FORMAT = "dglmapsparse-graph/3"
 
 
 @dataclass
@@ -165,8 +168,6 @@ def build_graph(kmap, queries: Optional[Dict[str, object]] = None, conf: Optiona
 def save_graph(out, g, meta, query_arrays=None):
     import dgl
 
-    from .model import scoring_inputs
-
     inputs = scoring_inputs(g)
     with atomic_dir(out) as tmp:
         desc = g.nodes["keypoint"].data.pop("desc")
@@ -235,7 +236,7 @@ def load_array(path, rows=None, what="rows", ndim=None):
 
 
 def load_scoring_inputs(graph_dir):
-    """The map's ``model.scoring_inputs`` as saved with its graph: all whole-map scoring reads."""
+    """The map's ``schema.scoring_inputs`` as saved with its graph: all whole-map scoring reads."""
     import torch
 
     meta = load_meta(graph_dir)
@@ -270,13 +271,6 @@ def load_query_arrays(graph_dir, name):
     if n_points is not None and len(point) and (point.min() < 0 or point.max() >= n_points):
         raise InputError(path, f"names point {int(point.max())}, but the map has {n_points} points")
     return arrays
-
-
-def query_image_counts(graph_dir, name, n_points):
-    """Distinct query images of the set ``name`` that see each point (what K-Cover counts)."""
-    q = load_query_arrays(graph_dir, name)
-    pairs = np.unique(np.stack([q["point"], q["image"]], axis=1), axis=0)
-    return np.bincount(pairs[:, 0], minlength=n_points).astype(np.int64)
 
 
 def describe(g):

@@ -11,7 +11,11 @@ source keypoints: the same code scores one image's points during training and ev
 map at scoring time.
 
 What the model sees is ``INPUTS`` and nothing else: ``input_features`` is the only path from the
-graph to the network, and the graph holds no query-side field (see ``graph``).
+graph to the network, and the graph holds no query-side field (see ``graph``). Both, and
+``scoring_inputs``, live in ``schema`` (importable from here too), so that ``graph`` can save the
+scoring inputs without importing the network.
+
+May import: schema.
 """
 
 from dataclasses import dataclass
@@ -20,11 +24,7 @@ from typing import Tuple
 import torch
 from torch import nn
 
-from .graph import KNN, VISIBILITY
-
-# The whitelist of node features the network reads: (node type, field). Nothing else — no
-# observation counts, positions, image ids, labels or query data — goes in.
-INPUTS = (("keypoint", "desc"),)
+from .schema import INPUTS, KNN, VISIBILITY, input_features, knn_table, scoring_inputs
 
 G2_KINDS = ("gat-sum", "gat-mean", "graphconv", "sage")
 
@@ -41,11 +41,6 @@ class ModelConfig:
     # g3: 64 -> 64 -> 32 -> 1, halving towards the scalar score.
     mlp_widths: Tuple[int, ...] = (64, 32)
     negative_slope: float = 0.1  # LeakyReLU(0.1), the paper's
-
-
-def input_features(g, keypoint_ids):
-    """The network's input for the given keypoint nodes: their descriptors, as float32."""
-    return g.nodes["keypoint"].data["desc"][keypoint_ids].float()
 
 
 class MapSparsifier(nn.Module):
@@ -119,44 +114,6 @@ def score_map_dgl(model, g):
     return model([g, g], input_features(g, slice(None))).numpy()
 
 
-@torch.no_grad()
-def scoring_inputs(g):
-    """The whole map's input to ``score_points``: ``desc_sum`` (N_p, D) float32, each point's sum of
-    its keypoints' descriptors (what g1 aggregates: it is linear, so the sum can be taken once per
-    map, not once per scoring), and ``knn`` (N_p, k+1) int64, each point's kNN in-neighbours
-    (itself included). Built from ``input_features`` only, like every input of the model."""
-    import warnings
-
-    n_p = g.num_nodes("point")
-    kp, point = g.edges(etype=VISIBILITY)
-    # the sum as a sparse (points x keypoints) product: MKL's SpMM is 2x quicker than index_add_
-    counts = torch.bincount(point, minlength=n_p)
-    crow = torch.cat([torch.zeros(1, dtype=torch.int64), counts.cumsum(0)])
-    with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta")
-        by_point = torch.sparse_csr_tensor(crow, kp[torch.argsort(point)], torch.ones(len(kp)), size=(n_p, len(kp)))
-        desc_sum = by_point @ input_features(g, slice(None))
-    return {"desc_sum": desc_sum, "knn": knn_table(g)}
-
-
-def knn_table(g):
-    """(N_p, k+1) in-neighbours of each point over the kNN relation (itself among them), or None
-    when points have different in-degrees (a graph not built by ``graph``: forward is used then)."""
-    n_p = g.num_nodes("point")
-    src, dst = g.edges(etype=KNN)
-    if n_p == 0 or len(dst) % n_p:
-        return None
-    k = len(dst) // n_p - 1
-    points = torch.arange(n_p)
-    # graph.build_graph's order: k neighbours per point, point by point, then one self-loop per point
-    if torch.equal(dst[: n_p * k], points.repeat_interleave(k)) and torch.equal(dst[n_p * k :], points):
-        return torch.cat([src[: n_p * k].view(n_p, k), src[n_p * k :, None]], dim=1)
-    order = torch.argsort(dst, stable=True)
-    if not torch.equal(dst[order].view(n_p, -1), points[:, None].expand(n_p, k + 1)):
-        return None
-    return src[order].view(n_p, -1)
-
-
 def _neighbour_matrix(knn, values, heads=1):
     """Sparse CSR (N_p, N_p * heads): row i holds ``values[i]`` ((heads, k+1), or (k+1,)) at the
     columns j * heads + h of its neighbours j, so that one SpMM with features laid out as
@@ -224,4 +181,7 @@ def score_map(model, g):
     return score_points(model, inputs["desc_sum"], inputs["knn"])
 
 
-__all__ = ["INPUTS", "G2_KINDS", "ModelConfig", "MapSparsifier", "build", "score_map", "score_points", "scoring_inputs"]
+__all__ = [
+    "INPUTS", "G2_KINDS", "ModelConfig", "MapSparsifier", "build", "input_features", "knn_table", "score_map",
+    "score_points", "scoring_inputs",
+]  # fmt: skip

@@ -11,12 +11,14 @@ Seeded at one image, DGL samples from the output backwards, so the blocks come o
 The GNN runs g1 on blocks[0] and g2 on blocks[1]; blocks[1]'s destination points are exactly
 the points that image observes, i.e. the ones that get a score. Only map-side edge types
 exist in the graph, so nothing of the query set can be sampled.
+
+May import: graph, io_utils, schema.
 """
 
 from dataclasses import dataclass, field
 from typing import Dict, List, Optional
 
-from .graph import KNN, REV_CONTAINING, REV_VISIBILITY, VISIBILITY
+from .schema import KNN, REV_CONTAINING, REV_VISIBILITY, VISIBILITY
 
 HOPS = (VISIBILITY, KNN, REV_VISIBILITY, REV_CONTAINING)  # input layer first, as DGL wants
 

@@ -6,6 +6,8 @@ the kNN table, both saved with the graph), which gives each point the score the 
 path and ``forward`` give it (tested to 1e-5). Writes ``SCORES.npz``
 (``score``: float32 per point, plus the map's point count and the checkpoint it came from) and
 ``SCORES.png``, the score histogram (the paper finds it close to binary).
+
+May import: checkpoint, graph, io_utils, model.
 """
 
 import argparse
@@ -15,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .checkpoint import model_from_checkpoint
 from .graph import load_meta, load_scoring_inputs
 from .io_utils import InputError, atomic_file, to_json
 
@@ -82,8 +85,6 @@ def histogram(scores, png, title=""):
 
 
 def main(graph_dir, checkpoint, out):
-    from .train import model_from_checkpoint
-
     model, doc = model_from_checkpoint(checkpoint)
     meta = load_meta(graph_dir)
     inputs = load_scoring_inputs(graph_dir)  # not the heterograph: scoring reads no keypoint

@@ -12,6 +12,9 @@ Outputs (``--out``): ``checkpoints/epoch_NNN.pt`` after every epoch (weights, op
 metrics so far), ``best.pt``, ``metrics.json`` and ``training.png``. ``--resume`` continues from
 the last checkpoint to the same weights an uninterrupted run reaches: nothing random is drawn
 outside the per-epoch seeded image order and the initial weights.
+
+May import: checkpoint, config, evaluate, graph, io_utils, kapture_io, labels, losses, model, sampler, score,
+select_points, sparsify.
 """
 
 import argparse
@@ -29,6 +32,7 @@ import numpy as np
 import torch
 
 from . import config as config_mod
+from .checkpoint import checkpoint_doc, load_checkpoint, model_from_checkpoint, save_checkpoint
 from .graph import load_graph, load_meta, load_scoring_inputs
 from .io_utils import InputError, atomic_file, run_lock, to_json
 from .labels import load_labels
@@ -147,48 +151,6 @@ def validate(model, inputs, val: Validation, conf: TrainConfig, seed):
     return dict(recall=recall, n_kpts=rec["n_kpts"], n_above=int((scores > 0.1).sum()))
 
 
-def checkpoint_doc(model, opt, epoch, metrics, conf, seed, in_width, best):
-    return dict(
-        format="dglmapsparse-checkpoint/1", epoch=epoch, seed=seed, in_width=in_width, config=asdict(conf),
-        model=model.state_dict(), optimizer=opt.state_dict(), metrics=metrics, best=best,
-    )  # fmt: skip
-
-
-def save_atomic(doc, path):
-    with atomic_file(path) as tmp:
-        torch.save(doc, tmp)
-
-
-def load_checkpoint(path):
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(path, "no such checkpoint")
-    try:
-        doc = torch.load(path, map_location="cpu")
-    except Exception as e:  # torch raises many types for a file that is not its own
-        raise InputError(path, f"not a checkpoint ({type(e).__name__})") from e
-    if not isinstance(doc, dict) or doc.get("format") != "dglmapsparse-checkpoint/1":
-        raise InputError(path, "not a dglmapsparse checkpoint")
-    return doc
-
-
-def model_from_checkpoint(path):
-    from .model import MapSparsifier
-
-    doc = load_checkpoint(path)
-    try:
-        conf = config_mod.override(ModelConfig(), doc["config"]["model"], path)
-        model = MapSparsifier(int(doc["in_width"]), conf)
-    except (KeyError, TypeError, ValueError) as e:
-        raise InputError(path, f"a checkpoint without a usable model config ({type(e).__name__}: {e})") from e
-    try:
-        model.load_state_dict(doc["model"])
-    except (KeyError, RuntimeError) as e:  # weights of another architecture or width than its config says
-        first = str(e).strip().splitlines()[-1].strip()[:160]
-        raise InputError(path, f"its weights do not fit its model config ({first})") from e
-    return model.eval(), doc
-
-
 def _resumable(conf_dict):
     """The config fields a resumed run must share with the interrupted one (all but epochs)."""
     return {k: v for k, v in conf_dict.items() if k != "epochs"}
@@ -258,9 +220,9 @@ def main(graphs, out, val: Validation, conf: Optional[TrainConfig] = None, seed=
             score = v["recall"][conf.val_threshold]
             if best is None or score > best["score"]:
                 best = dict(epoch=epoch, score=score)
-                save_atomic(checkpoint_doc(model, opt, epoch, metrics, conf, seed, in_width, best), out / "best.pt")
+                save_checkpoint(checkpoint_doc(model, opt, epoch, metrics, conf, seed, in_width, best), out / "best.pt")
             ckpt = out / "checkpoints" / f"epoch_{epoch:03d}.pt"
-            save_atomic(checkpoint_doc(model, opt, epoch, metrics, conf, seed, in_width, best), ckpt)
+            save_checkpoint(checkpoint_doc(model, opt, epoch, metrics, conf, seed, in_width, best), ckpt)
             write_metrics(out, metrics, best)
             print(
                 f"epoch {epoch + 1}/{conf.epochs}: L {mean[0]:.4f} (bce {mean[1]:.4f}, kc {mean[2]:.3f}), "

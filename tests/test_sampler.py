@@ -7,6 +7,7 @@ import torch
 
 from dglmapsparse import graph as G
 from dglmapsparse import sampler as S
+from dglmapsparse.select_points import query_visibility
 
 
 @pytest.fixture(scope="module")
@@ -63,7 +64,8 @@ def test_query_set_stays_outside_the_graph(vg_map, vg_queries, vg_graph):
     expected = np.zeros(g.num_nodes("point"), dtype=np.int64)
     for p, img in {(p, img) for p, _, img, _ in query_obs}:
         expected[p] += 1
-    assert G.query_image_counts(graph_dir, "test", g.num_nodes("point")).tolist() == expected.tolist()
+    counts = np.asarray(query_visibility(graph_dir, "test", g.num_nodes("point")).sum(axis=0)).ravel()
+    assert counts.astype(np.int64).tolist() == expected.tolist()
     # nothing query-derived on any node: DGL copies node fields into every sampled block
     assert {k for nt in g.ntypes for k in g.nodes[nt].data} == {
         "desc", "xy", "image", "kp_index", "xyz", "n_obs", "sensor", "timestamp", "session", "split", "center",
