@@ -425,7 +425,7 @@ def test_every_stage_reads_feature_files_through_one_reader(bad_map, tmp_path):
     assert e.value.path == str(desc) and not (tmp_path / "sparse").exists()
     m = localize.read_map(bad_map)
     with pytest.raises(InputError, match=problem) as e:
-        localize._read_map_features(m, [m.names.index("01.jpg")])
+        localize.inputs._read_map_features(m, [m.names.index("01.jpg")])
     assert e.value.path == str(desc)
     sift = bad_map / "reconstruction"
     kps, descs = kapture_io.read_image_features(

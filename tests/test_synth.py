@@ -140,14 +140,17 @@ def test_methods_never_read_the_truth():
     # scripts of experiments/; the study reports what they find but feeds nothing to a method
     def readers(folder, pattern):
         return sorted(
-            p.name for p in (ROOT / folder).glob(pattern) if re.search(r"world\.npz|[\"'/]truth[\"'/]", p.read_text())
+            p.relative_to(ROOT / folder).as_posix()
+            for p in (ROOT / folder).glob(pattern)
+            if re.search(r"world\.npz|[\"'/]truth[\"'/]", p.read_text())
         )
 
-    assert readers("dglmapsparse", "*.py") == ["plot_world.py", "synth.py"]
+    # synth/ is the writer: its package docstring describes the file, slices.py writes it
+    assert readers("dglmapsparse", "**/*.py") == ["plot_world.py", "synth/__init__.py", "synth/slices.py"]
     assert readers("experiments", "*") == ["analysis.py", "probe_world.py"]
     # and no pipeline stage imports them
-    for p in (ROOT / "dglmapsparse").glob("*.py"):
-        if p.name not in ("synth.py", "plot_world.py", "cli.py"):
+    for p in (ROOT / "dglmapsparse").rglob("*.py"):
+        if p.parent.name != "synth" and p.name not in ("plot_world.py", "cli.py"):
             assert not re.search(r"import .*(plot_world|analysis|probe_world)", p.read_text()), p.name
 
 
@@ -292,7 +295,7 @@ def test_same_config_same_seed_byte_identical_and_world_json_is_the_full_config(
 
 
 # The default worlds are frozen: the GNN is trained and compared on them. Changing a preset's
-# parameters needs a WORLD_VERSION bump (and the README's numbers measured again).
+# parameters needs a WORLD_VERSION bump (and the numbers in docs/ measured again).
 FROZEN = {
     "version": 2,
     "small": "ad8e998522558ee5e64dded27278b993130de5d60ceb67b3f5de5d6ec2d68949",
@@ -339,10 +342,14 @@ def test_retrieval_can_fail_and_pose_pairs_remain_an_option(tmp_path):
     assert summary["retrieval_success"] == {"cam0": 1.0, "cam1": 1.0}
 
 
-# ... and so is what the generator makes of them (a few files of tiny, seed 0)
+# ... and so is what the generator makes of them (a few files of tiny, seed 0). The pairs file's
+# scores are products of global features (kapture-localization's get_similarity, through BLAS),
+# whose last digits differ between OpenBLAS's CPU kernels (here: Zen/Haswell, Sandybridge,
+# Prescott, Nehalem; the AVX-512 machines' digest of the raw file was d3ba07a0...); the pairs and
+# their scores to 4 decimals are the same on all of them, and that is what is frozen.
 FROZEN_TINY_FILES = {
     "map/reconstruction/points3d.txt": "a705915d4f3ee54c811b5973915e798c41031e36b067f7b4c31036848bcd5597",
-    "pairs_query_map.txt": "d3ba07a097622ff4dcdd0bb16eaae86630c5950a64b6b751b04a262bb44ef4c6",
+    "pairs_query_map.txt": "6460082b916fa3a9171f47d6d527f7e03df2bcba8a5291dab980fb2885a43c9d",
     "map/reconstruction/descriptors/r2d2/session_00/cam1/000003.png.desc": (
         "377e614d0c95d2571396617111b2b47ee1acfafd9ce101a024bffdbb1070806f"
     ),
@@ -355,4 +362,11 @@ FROZEN_TINY_FILES = {
 def test_default_world_output_is_frozen_at_this_version(tiny):
     assert synth.WORLD_VERSION == FROZEN["version"], "update FROZEN_TINY_FILES with the new version's digests"
     found = {name: digest(tiny)[f"slice0/{name}"] for name in FROZEN_TINY_FILES}
+    found["pairs_query_map.txt"] = pairs_digest(tiny / "slice0" / "pairs_query_map.txt")
     assert found == FROZEN_TINY_FILES
+
+
+def pairs_digest(path):
+    """A hash of a pairs file's (query, map image, score to 4 decimals) rows, in sorted order."""
+    rows = sorted((q, m, f"{float(s):.4f}") for q, m, s in kt.pairs(path))
+    return hashlib.sha256("\n".join(", ".join(r) for r in rows).encode()).hexdigest()

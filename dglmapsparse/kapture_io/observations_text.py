@@ -6,6 +6,8 @@ of Python tuples (10 s for the 2.8 M observations of a paper-size map; under 1 s
 ``read(obs_file, keypoints_type, image_names)`` returns (point, image, keypoint) in kapture's order,
 or None for a file outside the plain forms handled here: kapture's reader then reads it, or words
 the error.
+
+May import: io_utils.
 """
 
 import codecs
@@ -15,7 +17,7 @@ import re
 
 import numpy as np
 
-from .io_utils import InputError
+from ..io_utils import InputError
 
 
 def unknown_image(obs_file, point_id, image_name):

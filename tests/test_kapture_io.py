@@ -11,8 +11,10 @@ import kapture.io.csv as kcsv
 import numpy as np
 import pytest
 
-from dglmapsparse import kapture_io, observations_text
+from dglmapsparse import kapture_io
 from dglmapsparse.io_utils import InputError
+from dglmapsparse.kapture_io import observations_text
+from dglmapsparse.kapture_io.features import _all_finite
 
 NAMES = ["a.jpg", "b.jpg", "my image.jpg", "café.jpg", "seven_7", "eight__8", "nine___9", "x" * 16, "y" * 17]
 
@@ -216,11 +218,11 @@ def test_random_files(tmp_path, seed, chunk_bytes):
 
 
 def test_all_finite():
-    assert kapture_io._all_finite(np.full((4, 3), 3e38, dtype=np.float32))  # the sum overflows
+    assert _all_finite(np.full((4, 3), 3e38, dtype=np.float32))  # the sum overflows
     for bad in (np.inf, -np.inf, np.nan):
         a = np.ones((4, 3), dtype=np.float32)
         a[2, 1] = bad
-        assert not kapture_io._all_finite(a)
+        assert not _all_finite(a)
 
 
 def test_numpy_huge_pages_setting_is_restored(tmp_path):

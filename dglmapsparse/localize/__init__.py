@@ -1,0 +1,216 @@
+"""Localize query images against a kapture map (full or sparsified), two ways that must agree.
+
+``kapture``: kapture-localization's pipeline, each step a subprocess with its own command line:
+``kapture_merge.py`` (map + queries) → ``kapture_compute_matches.py`` (mutual nearest neighbours
+on the image pairs) → ``kapture_pycolmap_localize.py`` (2D-3D correspondences through the map's
+observations, RANSAC PnP with pycolmap). It is what a user of the paper runs, and the reference.
+
+``fast`` (default): the same steps in one process, for sweeps that localize thousands of queries
+dozens of times: the map's kept keypoints (those observing a point) are matched to each query's
+keypoints by a batched torch matmul with the mutual check, correspondences are deduplicated as
+kapture-localization's default (``ignore``: each query keypoint and each 3D point used once, in
+pair order), and the pose comes from a RANSAC PnP with the same options (``--ransac``):
+``pycolmap`` (default: the very call kapture-localization makes, so ``fast`` reproduces the
+reference's poses) or ``poselib`` (PoseLib's LO-RANSAC: P3P, MSAC scoring and local optimisation,
+then a Cauchy-loss refinement on the inliers as COLMAP's). RANSAC is most of the fast localizer's
+time; PoseLib's takes a quarter to a third of pycolmap's on the same correspondences, and its poses
+differ from pycolmap's nearly as much as pycolmap's own differ between two random draws. But on
+sparse maps it finds more poses: recall +0.007 on a paper-size slice sparsified to 5 %, up to
++0.018 at 2 % and +0.035 on tests/test_localize.py's sparse slice, beyond the 0.01 (and that test's
+0.03) by which ``fast`` should follow ``kapture``; so it is an option, not the default (see
+experiments/bench_localize.py and tests/test_poselib.py).
+
+``dglmapsparse localize`` writes a *localized query kapture*: the queries, their estimated poses,
+``reconstruction/observations.txt`` with each query's inlier 2D-3D matches (map point ids) and the
+query features — what ``graph --queries`` reads for labels and ILP(query).
+
+The parts: ``inputs`` (options, the map and the queries as the localizers read them, the
+``Localization`` they return), ``matching`` (the fast localizer's correspondences), ``ransac``
+(its PnP RANSACs), ``kapture_pipeline`` (the kapture localizer); here, ``localize`` and the
+command line. Every name is importable from ``dglmapsparse.localize``.
+
+May import: io_utils, kapture_io, pairs; within localize: inputs, matching, ransac, kapture_pipeline.
+"""
+
+import argparse
+import logging
+import shutil
+import time
+from pathlib import Path
+
+import kapture
+import kapture.io.csv as kcsv
+import numpy as np
+
+from ..io_utils import InputError, atomic_dir
+from ..kapture_io import feature_config, write_kapture
+from ..pairs import MAX_UNKNOWN_SHARE, read_pairs
+from .inputs import LOCALIZERS, RANSACS, Localization, LocalizeConfig, MapIndex, Queries, read_map, read_queries
+from .kapture_pipeline import kapture_inliers, localize_kapture, write_query_kapture
+from .matching import Correspondences, correspondences, first_unique, mutual_matches
+from .ransac import (
+    MIN_INLIERS,
+    POSELIB_MODELS,
+    SOLVERS,
+    estimate_poses,
+    poselib_solver,
+    poses_agree,
+    pycolmap_solver,
+    solver,
+)
+
+__all__ = [
+    "LOCALIZERS", "RANSACS", "Localization", "LocalizeConfig", "MapIndex", "Queries", "read_map", "read_queries",
+    "kapture_inliers", "localize_kapture", "write_query_kapture", "Correspondences", "correspondences",
+    "first_unique", "mutual_matches", "MIN_INLIERS", "POSELIB_MODELS", "SOLVERS", "estimate_poses", "poselib_solver",
+    "poses_agree", "pycolmap_solver", "solver", "localize_fast", "localize", "write_localized", "main",
+    "add_localizer_arguments", "add_arguments", "config", "run",
+]  # fmt: skip
+
+logger = logging.getLogger(__name__)
+
+
+def localize_fast(m: MapIndex, q: Queries, pairs, conf: LocalizeConfig) -> Localization:
+    import quaternion
+
+    t0 = time.time()
+    solve = solver(conf, q)  # before matching: a camera PoseLib lacks is an error, found at once
+    c = correspondences(m, q, pairs, conf)
+    t1 = time.time()
+    results = estimate_poses(c, m, q, conf, solve)
+    poses, n_matches, n_inliers = {}, {}, {}
+    inlier_mask = np.zeros(len(c.query), dtype=bool)
+    for i, (name, ret) in enumerate(zip(q.names, results)):
+        lo, hi = c.bounds[i], c.bounds[i + 1]
+        n_matches[name], n_inliers[name] = int(hi - lo), 0
+        if ret is None:
+            continue
+        mat, mask = ret
+        poses[name] = kapture.PoseTransform(quaternion.from_rotation_matrix(mat[:3, :3]), mat[:3, 3])
+        n_inliers[name] = int(mask.sum())
+        inlier_mask[lo:hi] = mask
+    inliers = {"query": c.query[inlier_mask], "keypoint": c.keypoint[inlier_mask], "point": c.point[inlier_mask]}
+    info = {"ransac": conf.ransac, "ransac_seconds": time.time() - t1}
+    return Localization(list(q.names), poses, n_matches, n_inliers, inliers, time.time() - t0, info)
+
+
+def localize(
+    map_dir,
+    query_dir,
+    pairs_file,
+    localizer="fast",
+    keypoints=None,
+    descriptors=None,
+    conf=None,
+    work=None,
+    sensors=None,
+    allow_unknown_pairs=False,
+):
+    """Localize the queries of ``query_dir`` on the kapture map ``map_dir``; returns a Localization.
+    A pairs file naming more than a few images that neither kapture holds is refused unless
+    ``allow_unknown_pairs`` (see pairs.read_pairs)."""
+    if localizer not in LOCALIZERS:
+        raise InputError(localizer, f"unknown localizer; choose from {LOCALIZERS}")
+    conf = conf or LocalizeConfig()
+    m = read_map(map_dir)
+    q = read_queries(query_dir, m.feature_types, keypoints, descriptors, sensors)
+    q_desc = q.descriptors_dir / "descriptors.txt"
+    q_size, m_size = feature_config(kapture.Descriptors, q_desc).dsize, m.kd.descriptors[m.feature_types[1]].dsize
+    if q_size != m_size:  # they could not be matched
+        raise InputError(q_desc, f"{q_size}-D descriptors, but the map's are {m_size}-D")
+    # every query image is known, not only those of ``sensors``: pairs of the other cameras'
+    # queries are rightly in the file; the map's names are all its records, sparsified or not
+    every_query = [name for _, _, name in kapture.flatten(q.kd.records_camera)]
+    pairs = read_pairs(pairs_file, q.names, m.names, every_query + list(m.names), allow_unknown_pairs)
+    if localizer == "fast":
+        return localize_fast(m, q, pairs, conf), m, q
+    if work is None:
+        raise ValueError("the kapture localizer needs a work folder")
+    return localize_kapture(m, q, pairs, Path(work), conf), m, q
+
+
+def write_localized(out, loc: Localization, q: Queries, with_observations=True):
+    """A localized query kapture: the queries, estimated poses and inlier 2D-3D matches."""
+    base = kapture.Kapture(sensors=q.kd.sensors, rigs=q.kd.rigs, records_camera=q.kd.records_camera)
+    records = {r[2]: (r[0], r[1]) for r in kapture.flatten(q.kd.records_camera)}
+    base.trajectories = kapture.Trajectories()
+    for name, pose in loc.poses.items():
+        base.trajectories[records[name]] = pose
+    observations = None
+    if with_observations and loc.inliers is not None:
+        observations = kapture.Observations()
+        for qi, k, p in zip(*(loc.inliers[key].tolist() for key in ("query", "keypoint", "point"))):
+            observations.add(p, q.keypoints_type, loc.names[qi], k)
+        write_kapture(out, base, loc.names, q.keypoints_dir, q.descriptors_dir, observations=observations,
+                      feature_types=q.feature_types)  # fmt: skip
+    else:
+        kcsv.kapture_to_dir(str(out), base)
+
+
+def main(
+    map_dir, query_dir, pairs_file, out, localizer="fast", keypoints=None, descriptors=None, conf=None, sensors=None,
+    allow_unknown_pairs=False,
+):  # fmt: skip
+    with atomic_dir(out) as tmp:
+        loc, _, q = localize(
+            map_dir, query_dir, pairs_file, localizer, keypoints, descriptors, conf, tmp / "work", sensors,
+            allow_unknown_pairs,
+        )  # fmt: skip
+        shutil.rmtree(tmp / "work", ignore_errors=True)
+        write_localized(tmp, loc, q)
+    how = localizer if localizer == "kapture" else f"{localizer}, {loc.info['ransac']} RANSAC"
+    print(f"{out}: {len(loc.poses)}/{len(loc.names)} queries localized ({how}, {loc.seconds:.1f} s)")
+    return loc
+
+
+def add_localizer_arguments(parser: argparse.ArgumentParser):
+    parser.add_argument("--map", required=True, help="kapture map (full or sparsified)")
+    parser.add_argument("--query", required=True, help="query kapture (ground truth poses, if any, are not used)")
+    parser.add_argument("--pairs", required=True, help="query-map image pairs file (see `dglmapsparse pairs`)")
+    parser.add_argument("--localizer", choices=LOCALIZERS, default="fast")
+    parser.add_argument("--keypoints", help="query keypoints folder, when the query kapture has no features")
+    parser.add_argument("--descriptors", help="query descriptors folder, when the query kapture has no features")
+    parser.add_argument("--query-sensors", help="comma-separated cameras: localize only their query images")
+    parser.add_argument(
+        "--allow-unknown-pairs",
+        action="store_true",
+        help="drop pairs naming an image in neither kapture even when they are more than "
+        f"{MAX_UNKNOWN_SHARE:.0%}% of the file (default: refuse the file)",  # %%: argparse formats help
+    )
+    parser.add_argument("--max-error", type=float, default=LocalizeConfig.max_error, help="RANSAC threshold, px")
+    parser.add_argument(
+        "--max-trials",
+        type=int,
+        default=LocalizeConfig.max_num_trials,
+        help="RANSAC trials at most (kapture's default)",
+    )
+    parser.add_argument(
+        "--ransac",
+        choices=RANSACS,
+        help=f"the fast localizer's RANSAC PnP (default {LocalizeConfig.ransac}); kapture's runs pycolmap's",
+    )
+
+
+def add_arguments(parser: argparse.ArgumentParser):
+    add_localizer_arguments(parser)
+    parser.add_argument("--out", required=True, help="output localized query kapture")
+
+
+def config(args):
+    if args.max_error <= 0 or args.max_trials < LocalizeConfig.min_num_trials:
+        raise InputError("--max-error/--max-trials", f"need > 0 px and >= {LocalizeConfig.min_num_trials} trials")
+    # kapture_pycolmap_localize.py has no other RANSAC: say so rather than quietly run pycolmap's
+    if args.localizer == "kapture" and args.ransac not in (None, "pycolmap"):
+        raise InputError(f"--ransac {args.ransac}", "the kapture localizer runs pycolmap's RANSAC only")
+    return LocalizeConfig(
+        max_error=args.max_error, max_num_trials=args.max_trials, ransac=args.ransac or LocalizeConfig.ransac
+    )
+
+
+def run(args):
+    conf = config(args)
+    sensors = args.query_sensors.split(",") if args.query_sensors else None
+    main(
+        args.map, args.query, args.pairs, args.out, args.localizer, args.keypoints, args.descriptors, conf, sensors,
+        args.allow_unknown_pairs,
+    )  # fmt: skip

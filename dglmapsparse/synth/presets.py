@@ -1,0 +1,192 @@
+"""The synthetic world's parameters: the classes, seasons, appearance and retrieval settings, every
+field of ``WorldConfig``, the presets (``tiny``, ``small``, ``paper``), and ``world_config``,
+which applies a JSON config and overrides and checks the result.
+
+May import: config, io_utils.
+"""
+
+from dataclasses import dataclass, field
+from typing import Dict, Tuple
+
+from ..config import override, read_json
+from ..io_utils import InputError
+
+CLASSES = ("facade", "pole", "foliage", "ground", "car")
+FACADE, POLE, FOLIAGE, GROUND, CAR = range(len(CLASSES))
+DIM = 128
+GLOBAL_TYPE = "place_season"  # the global features' type name in kapture
+WORLD_VERSION = 2  # bumped whenever a preset's world changes
+
+
+@dataclass(frozen=True)
+class Season:
+    leaves: float  # share of foliage points present
+    texture: int  # foliage appearance: seasons sharing it share leaf descriptors
+    crown_opacity: float  # chance that a tree crown hides what lies behind it
+    ground: float  # ground detectability (snow hides it in winter, and changes how the street looks)
+
+
+def _seasons():
+    return {
+        "summer": Season(1.0, 0, 0.9, 1.0),
+        "late_summer": Season(1.0, 0, 0.85, 1.0),
+        "autumn": Season(0.9, 1, 0.7, 1.0),
+        "winter": Season(0.1, 2, 0.1, 0.3),
+        "spring": Season(0.6, 3, 0.5, 1.0),
+    }
+
+
+@dataclass(frozen=True)
+class Appearance:
+    """Local descriptors: a shared dictionary of texture *words* (a window corner, a leaf blob, a
+    kerb edge, ...) of which each class prefers a few, plus a per-point part that makes matching
+    possible. What a descriptor says about its class is partial by construction: a point takes
+    one of its class's words with probability ``preferred``, else any word, and cars share a word
+    with facades (glass, corners)."""
+
+    words: int = 16
+    strength: float = 0.5  # norm of the word part of a unit base descriptor (0: no class information)
+    preferred: float = 0.8
+    class_words: Dict[str, Tuple[int, ...]] = field(
+        default_factory=lambda: dict(
+            facade=(0, 1, 2, 3), pole=(4, 5), foliage=(6, 7, 8, 9), ground=(10, 11), car=(12, 13, 1)
+        )
+    )
+
+
+@dataclass(frozen=True)
+class Retrieval:
+    """Per-image global descriptors and the image pairs retrieved with them.
+
+    An image's global descriptor is the mix of what it shows, weighted by its share of the
+    image's keypoints: facades and poles give the place's stable appearance (a smooth random
+    field along each side of the street, correlated over ``place_scale`` m), foliage its
+    season's appearance of that place, the ground the street's (nearly the same everywhere,
+    different under snow), parked cars a session's own; plus per-image noise. Under seasonal
+    change only the stable part is shared with the map, so retrieval fails where the map saw
+    mostly leaves."""
+
+    pairs: str = "retrieval"  # pairs_*.txt from the global features ("retrieval") or from the true poses ("poses")
+    dim: int = 256
+    place_scale: float = 3.0
+    aliasing: float = 0.7  # share of the stable appearance that is the street's style, correlated over style_scale m
+    style_scale: float = 25.0
+    ground_scale: float = 40.0
+    noise: float = 0.25
+    query_topk: int = 10  # map images per query
+    map_topk: int = 5  # map images per map image (for the mapping pipeline)
+
+
+@dataclass
+class WorldConfig:
+    street_length: float = 200.0  # m, per slice
+    frame_spacing: float = 2.0  # m between consecutive frames of a session
+    map_seasons: Tuple[str, ...] = ("summer", "summer", "late_summer", "summer", "late_summer", "summer")
+    query_seasons: Tuple[str, ...] = ("autumn", "autumn", "winter", "winter", "spring", "winter")
+    # cameras: one looking at each side of the street (cam0: +y, cam1: -y)
+    width: int = 640
+    height: int = 480
+    focal: float = 500.0
+    cam_height: float = 1.6
+    lane_offset: float = 1.5
+    lane_jitter: float = 0.4
+    yaw_jitter_deg: float = 4.0
+    pitch_deg: float = 8.0  # looking slightly up, at the facades
+    max_range: float = 40.0
+    ground_range: float = 12.0  # ground texture is resolvable only this close
+    resolution_depth: float = 6.0  # m: detection probability falls as resolution_depth / depth beyond it
+    pixel_noise: float = 0.7
+    map_position_noise: float = 0.03  # m, on triangulated map points
+    # structure (densities in points per m^2 or per m)
+    facade_setback: Tuple[float, float] = (12.0, 20.0)
+    building_width: Tuple[float, float] = (8.0, 30.0)
+    building_height: Tuple[float, float] = (6.0, 16.0)
+    facade_density: float = 1.0
+    pole_spacing: float = 15.0
+    pole_offset: float = 6.0
+    pole_height: float = 6.0
+    pole_density: float = 5.0
+    tree_spacing: float = 11.0
+    tree_offset: float = 8.0
+    crown_height: float = 5.5
+    crown_radius: Tuple[float, float] = (2.2, 3.2)
+    crown_points: int = 160
+    ground_density: float = 0.25
+    ground_halfwidth: float = 10.0
+    ground_prototypes: int = 12
+    parking_spacing: float = 6.0
+    parking_offset: float = 4.0
+    parking_occupancy: float = 1.0
+    car_points: int = 80
+    # detection probability and descriptor behaviour per class
+    detect: Dict[str, float] = field(
+        default_factory=lambda: dict(facade=0.6, pole=0.65, foliage=0.8, ground=2.0, car=0.8)
+    )
+    desc_noise: float = 0.25  # norm of the per-observation descriptor perturbation
+    ground_spread: float = 0.15  # a ground point's own part around its prototype
+    season_drift: float = 4.0  # norm of foliage's per-texture change: a new leaf texture (~75 degrees)
+    # Repeatability varies from point to point (salient corners vs faint texture), the same in
+    # every session: what the map detected often, a query is likely to detect too.
+    # Many points are faint (seen once or twice, like the short tracks of real SfM maps), a few
+    # are salient. Detection rate = min(1, class rate x saliency / mean saliency).
+    saliency: Dict[str, Tuple[float, float]] = field(
+        default_factory=lambda: dict(
+            facade=(0.5, 1.0), pole=(0.5, 1.0), foliage=(16.0, 16.0), ground=(0.5, 1.0), car=(0.5, 1.0)
+        )
+    )  # Beta(a, b) per class
+    distractor_ratio: float = 0.15  # unmatched keypoints per detected one
+    seasons: Dict[str, Season] = field(default_factory=_seasons)
+    appearance: Appearance = field(default_factory=Appearance)
+    retrieval: Retrieval = field(default_factory=Retrieval)
+
+
+@dataclass
+class Preset:
+    n_slices: int
+    world: WorldConfig
+
+
+PRESETS = {
+    "tiny": Preset(1, WorldConfig(street_length=24.0, frame_spacing=4.0)),
+    "small": Preset(3, WorldConfig()),
+    # the paper's appendix table for one CMU slice: ~1,400 map images, 420k points, 2.8M kpts
+    "paper": Preset(
+        1,
+        WorldConfig(
+            street_length=234.0,
+            facade_density=43.5,
+            crown_points=7000,
+            ground_density=10.9,
+            pole_density=219.0,
+            car_points=510,
+            # CMU maps hold many short tracks (6.7 observations per point in the paper's table)
+            detect=dict(facade=0.23, pole=0.25, foliage=0.31, ground=0.77, car=0.3),
+        ),
+    ),
+}
+
+
+def world_config(preset="tiny", overrides=None, config=None) -> WorldConfig:
+    """The preset's WorldConfig with a JSON config file's fields, then ``overrides``, applied."""
+    if preset not in PRESETS:
+        raise InputError(preset, f"unknown preset; choose from {sorted(PRESETS)}")
+    conf = PRESETS[preset].world
+    if config is not None:
+        conf = check(override(conf, read_json(config), config), config)
+    return check(override(conf, overrides or {}, "overrides"), "overrides")
+
+
+def check(conf: WorldConfig, source) -> WorldConfig:
+    """Values that have the right type but make no world."""
+    for s in tuple(conf.map_seasons) + tuple(conf.query_seasons):
+        if s not in conf.seasons:
+            raise InputError(source, f"season {s!r} is not defined; seasons: {', '.join(conf.seasons)}")
+    if conf.retrieval.pairs not in ("retrieval", "poses"):
+        raise InputError(source, f"retrieval.pairs: {conf.retrieval.pairs!r}, expected 'retrieval' or 'poses'")
+    look = conf.appearance
+    if not (0 <= look.strength < 1 and 0 <= look.preferred <= 1):
+        raise InputError(source, "appearance.strength must lie in [0, 1), appearance.preferred in [0, 1]")
+    for name, words in look.class_words.items():
+        if not words or min(words) < 0 or max(words) >= look.words:
+            raise InputError(source, f"appearance.class_words.{name}: word ids must lie in 0..{look.words - 1}")
+    return conf
