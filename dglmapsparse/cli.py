@@ -1,4 +1,7 @@
-"""The ``dglmapsparse`` command: one subcommand per pipeline stage."""
+"""The ``dglmapsparse`` command: one subcommand per pipeline stage.
+
+May import: io_utils.
+"""
 
 import argparse
 import logging
@@ -27,15 +30,20 @@ COMMANDS = {
 }
 
 
+def description(doc):
+    """A module docstring for --help, without its 'May import:' paragraph (docs/architecture.md)."""
+    return "\n\n".join(p for p in doc.strip().split("\n\n") if not p.startswith("May import:"))
+
+
 def build_parser():
-    parser = argparse.ArgumentParser(prog="dglmapsparse", description=__doc__)
+    parser = argparse.ArgumentParser(prog="dglmapsparse", description=description(__doc__))
     parser.add_argument("-v", "--verbose", action="store_true", help="log progress")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     import importlib
 
     for name, (module, help_text) in COMMANDS.items():
         mod = importlib.import_module(f".{module}", __package__)
-        p = sub.add_parser(name, help=help_text, description=(mod.__doc__ or help_text).strip())
+        p = sub.add_parser(name, help=help_text, description=description(mod.__doc__ or help_text))
         mod.add_arguments(p)
         p.set_defaults(run=getattr(mod, "run"))
     return parser

@@ -5,6 +5,8 @@ a copy of the dataclass ``conf`` with those fields replaced; nested dataclasses 
 merged key by key, so a file names only what it changes. An unknown key or a value of the wrong
 type raises an ``InputError`` naming the file and the dotted key (``appearance.strenght: unknown
 key; known: ...``) rather than being ignored or silently coerced.
+
+May import: io_utils.
 """
 
 import dataclasses

@@ -10,6 +10,8 @@ estimated poses go to ``OUT/poses`` (a kapture), also when there is no ground tr
 
 ``interpolate_recall`` gives the paper's Table 1 numbers: each recall-versus-#kpts curve
 linearly interpolated at given #kpts, averaged over slices weighted by their number of queries.
+
+May import: io_utils, localize, sparsify.
 """
 
 import argparse

@@ -1,4 +1,7 @@
-"""Small I/O helpers shared by every stage: the input-error type and atomic outputs."""
+"""Small I/O helpers shared by every stage: the input-error type and atomic outputs.
+
+May import: nothing of the package.
+"""
 
 import contextlib
 import os
@@ -174,7 +177,7 @@ def script_path(name):
     local = Path(sys.executable).parent / name
     found = local if local.exists() else shutil.which(name)
     if not found:
-        raise RuntimeError(f"{name} not found: install the pinned stack (see README)")
+        raise RuntimeError(f"{name} not found: install the pinned stack (see docs/stack.md)")
     return str(found)
 
 

@@ -12,6 +12,8 @@ Solvers: ``cbc`` (PuLP and its bundled CBC, the user's choice), ``highs`` (highs
 matrix directly), and ``lp-round`` (HiGHS's LP relaxation, rounded by keeping the n_desired points
 of largest fractional value; its gap is certified against the LP bound). With a time limit, the
 MIP solvers keep their best incumbent and report their own bound and gap.
+
+May import: io_utils.
 """
 
 import logging

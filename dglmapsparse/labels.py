@@ -3,6 +3,8 @@ the *training* queries localized on the full map (the graph's query set ``--quer
 ``train``), with n_desired = 500 as in the paper. Written into the graph folder as
 ``labels_NAME.npz`` (``label``: uint8 per point, 1 = selected) and ``labels_NAME.json`` (the
 ILP's parameters, status, objective and gap); the graph's own files are not touched.
+
+May import: graph, io_utils, kcover, select_points.
 """
 
 import argparse

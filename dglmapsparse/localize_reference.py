@@ -6,6 +6,8 @@
 the query images and features, the estimated poses, and ``reconstruction/observations.txt``
 holding each registered query's inlier 2D-3D matches, with the *map's* kapture point ids.
 That is the input ``graph --queries`` reads for labels and query-side visibility.
+
+May import: io_utils, kapture_io.
 """
 
 import argparse

@@ -8,6 +8,8 @@ L_KC = Σ_l |K − Σ_{i∈φ_l} s_i| + λ‖S‖₁ over map images l — of th
 since it needs no labels (transductive) — with φ_l the points image l's keypoints observe; K = 30,
 λ = 0.01. A training step on B images uses the mean of their terms, so its scale is that of the
 paper's one-image step whatever B is.
+
+May import: nothing of the package.
 """
 
 from dataclasses import dataclass

@@ -5,6 +5,8 @@ similarity, top-k map images per query), the code behind ``kapture_compute_image
 global features may live in an orphan folder (``TYPE/global_features``, as in the
 kapture-localization tutorial) covering map and query images, or inside each kapture
 (``reconstruction/global_features/TYPE``, as the synthetic benchmark writes them).
+
+May import: io_utils, kapture_io.
 """
 
 import argparse

@@ -2,6 +2,8 @@
 
 The kind of picture the paper's Fig. 2(b) shows. It reads the slice's ``truth/`` (allowed for
 analysis and plots only) and the camera poses of its map and query kaptures.
+
+May import: io_utils, synth.
 """
 
 import argparse

@@ -10,6 +10,8 @@ random among those scoring above 0.1, topped up at random from the rest if they 
 output is a selection file for ``sparsify``; its ``info`` holds the K-Cover objective of the
 selection on the map's visibility (every method, so they compare) and the ILP solver's status,
 bound and gap.
+
+May import: graph, io_utils, kcover, score, sparsify.
 """
 
 import argparse

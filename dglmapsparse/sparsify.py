@@ -9,6 +9,8 @@ the number of keypoint descriptors left, which equals the selected points' obser
 
 A *selection* is a JSON file (``format: dglmapsparse-selection``) holding the kept point ids and
 the method, budget and seed that produced it; ``select`` writes them, ``write_selection`` too.
+
+May import: io_utils, kapture_io.
 """
 
 import argparse

@@ -6,6 +6,8 @@ the COLMAP model with pycolmap and write a self-contained kapture map: the input
 poses, its keypoints/descriptors, and ``reconstruction/points3d.txt`` + ``observations.txt``.
 The COLMAP workspace is kept in ``OUT/colmap`` so that queries can later be registered
 against the same model; ``OUT/colmap/point3d_ids.txt`` maps kapture point rows to COLMAP ids.
+
+May import: io_utils, kapture_io.
 """
 
 import argparse

@@ -7,6 +7,8 @@ point), which no method may read. Per test slice and selection it reports the cl
 kept points, the share of them that the test camera's map images observe (``on cam1 side``),
 their mean track length and mean depth (distance from the map cameras that observe them), and
 from the evaluation the share of test queries localized and their median 2D-3D matches.
+
+May import: dglmapsparse; the world's truth files, as an analysis (never a method's input).
 """
 
 import argparse

@@ -6,6 +6,8 @@ slices, for each method × budget × seed: select → sparsify → evaluate (fas
 queries. Every stage writes its output atomically and is skipped when that output exists.
 ``collect`` gathers the records into ``results.json``; ``report`` draws recall against #kpts and
 writes the markdown tables.
+
+May import: dglmapsparse.
 """
 
 import json

@@ -6,6 +6,8 @@ The instance is ILP(map) of the slice (about 1,400 images × 363,000 points, 3,0
 observations): A is read from the kapture map's observations. For each solver it prints the
 model build time, the solve time, the objective of the returned selection, the certified lower
 bound and the gap between them. Generates ``data/synthetic/paper-0`` first if DIR is missing.
+
+May import: dglmapsparse.
 """
 
 import argparse

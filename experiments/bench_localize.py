@@ -22,6 +22,8 @@ RANSAC alone they are computed once more, and each RANSAC runs on them serially,
 core on the same correspondences in another order within each query, i.e. other random samples:
 how often a RANSAC agrees with itself across orders, and how much its recall moves, is what its
 own randomness allows: the yardstick for poselib ~ pycolmap.
+
+May import: dglmapsparse.
 """
 
 import argparse

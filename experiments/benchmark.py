@@ -15,6 +15,8 @@ Each stage runs in its own process: its time is the stage's work (imports exclud
 process's peak RSS (``os.wait4``). Finished stages are reused from ``OUT/scale-S/STAGE.json`` when the
 benchmark is run again (``--fresh`` redoes them). Writes ``OUT/benchmark.json`` and ``OUT/benchmark.md``
 (per-stage table, and with several sizes each stage's growth slope: log time over log #kpts).
+
+May import: dglmapsparse (each stage in its own process).
 """
 
 import argparse
@@ -290,7 +292,7 @@ def fmt_s(x):
     return "—" if x is None else (f"{x:.2f} s" if x < 10 else f"{x:.0f} s")
 
 
-def markdown(by_scale, conf, machine):
+def markdown(by_scale, machine):
     lines = [f"Machine: {machine}. Date: {time.strftime('%Y-%m-%d')}.", ""]
     for scale, r in by_scale.items():
         g = r["graph"]
@@ -350,7 +352,7 @@ def main(out="runs/benchmark", scales=(1.0,), conf=None, reference=True, fresh=F
                results={f"{s:g}": r for s, r in by_scale.items()},
                slopes=slopes(by_scale) if len(by_scale) > 1 else {})  # fmt: skip
     (out / "benchmark.json").write_text(json.dumps(doc, indent=1) + "\n")
-    text = markdown(by_scale, conf, doc["machine"])
+    text = markdown(by_scale, doc["machine"])
     (out / "benchmark.md").write_text(text + "\n")
     print(text)
     return doc

@@ -3,7 +3,7 @@
     run_experiment.sh slice4 [slice3 slice6 ...] [--data data/cmu] [--quick]
     python experiments/cmu.py synthetic --out DATA [--slice slice4] [--preset tiny]
 
-Expected under ``data/cmu/`` (README "Extended CMU Seasons"), per slice::
+Expected under ``data/cmu/`` (docs/cmu.md), per slice::
 
     sliceN/mapping/   kapture (kapture_download_dataset.py: Extended-CMU-Seasons_sliceN_mapping)
     sliceN/query/     kapture (Extended-CMU-Seasons_sliceN_query), with ground-truth poses
@@ -23,6 +23,8 @@ validates, camera 1 of the other slices is tested.
 ``synthetic`` writes a synthetic slice in exactly that layout (CMU image names, dated sessions,
 c0/c1 cameras, the reference session in mapping/, the other eleven in query/), so the real-data
 path runs end to end without the real images.
+
+May import: dglmapsparse.
 """
 
 import argparse
@@ -56,7 +58,7 @@ class CMUConfig:
     topk: int = 5  # retrieval pairs per image, mapping and queries
 
 
-HOW_TO = """How to get there (README "Extended CMU Seasons"):
+HOW_TO = """How to get there (docs/cmu.md):
   kapture_download_dataset.py update
   kapture_download_dataset.py install Extended-CMU-Seasons_{s}_mapping Extended-CMU-Seasons_{s}_query
   then move or symlink the two kaptures it unpacks (mapping/ and query/ of {s}) to {data}/{s}/mapping and

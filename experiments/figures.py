@@ -15,6 +15,8 @@
   reads the truth file.
 - ``graph_sizes`` (markdown): the appendix's per-slice graph sizes (nodes and edges by type) and
   the whole-map scoring time of each scored model.
+
+May import: dglmapsparse, analysis, table1.
 """
 
 import argparse
@@ -146,7 +148,7 @@ def fig5b(out, records, png):
     return rows
 
 
-def matched(out, records, method, budget, seed):
+def matched(records, method, budget, seed):
     """2D–3D matches of every test query of the ``method`` run at ``budget`` (all test slices)."""
     counts = []
     for r in records:
@@ -156,11 +158,11 @@ def matched(out, records, method, budget, seed):
     return np.array(counts)
 
 
-def fig6(out, records, png, budget, seed=0, methods=("gat-sum", "gat-sum-bce-only")):
+def fig6(records, png, budget, seed=0, methods=("gat-sum", "gat-sum-bce-only")):
     plt = _plt()
     fig, ax = plt.subplots(figsize=(5.5, 3.6))
     stats = {}
-    data = {m: matched(out, records, m, budget, seed) for m in methods}
+    data = {m: matched(records, m, budget, seed) for m in methods}
     top = max([d.max() for d in data.values() if len(d)] + [1])
     bins = np.arange(0, top + 2, max(1, int(np.ceil((top + 1) / 40))))  # whole matches per bin
     for m, d in data.items():
@@ -265,7 +267,7 @@ def main(out, world=None, budget=None, seed=0):
         if any(vals):
             lines.append(f"| {table1.ROWS[m]} | " + " | ".join(f"{np.mean(v):.3f}" if v else "–" for v in vals) + " |")
     lines.append("")
-    stats = fig6(out, records, out / "fig6_matches.png", budget, seed)
+    stats = fig6(records, out / "fig6_matches.png", budget, seed)
     if stats:
         lines += [
             f"Fig. 6: 2D–3D matches per test query at {budget} points (seed {seed}):",

@@ -6,6 +6,8 @@ a one-slice world (``--quick``) has no validation slice and validates on its tra
 Selections follow the paper's rule on the best epoch's scores, with the selection seed equal to the
 training seed, and go through the same sparsify → evaluate stages as the baselines. Finished
 trainings (``done.json``), scores and evaluations are reused; an interrupted training resumes.
+
+May import: dglmapsparse, baselines.
 """
 
 import json
@@ -19,11 +21,11 @@ from dglmapsparse import config, evaluate, score, select_points, sparsify, train
 
 METHODS = tuple(train.METHODS)
 
-# What the study changes from the paper's TrainConfig, and why (README "The GNN"):
+# What the study changes from the paper's TrainConfig, and why (docs/gnn.md):
 # - 128 images per step and 10 epochs: an epoch of one-image steps takes 35 s on a small world
 #   (3,600 steps), 128 per step 4 s; the default experiment trains three seeds and must stay
 #   well under 30 minutes;
-# - L_KC weighted 0.001, chosen on the validation slice (slice0, camera 1; README "The GNN"):
+# - L_KC weighted 0.001, chosen on the validation slice (slice0, camera 1; docs/gnn.md):
 #   at weight 1 its gradient (±1 on every point of every image) swamps L_BCE's mean over points,
 #   the labels are not learnt (L_BCE stays above the base rate's 0.22) and validation recall at
 #   500 points is 0.23-0.30; at 0.01 0.46, at 0.001 0.62 (mean of the three thresholds).

@@ -14,6 +14,8 @@ cross-validation) that tells *stable* map points (facade, pole) from the rest, o
 and reports the cross-validated balanced accuracy (0.5 = chance). It also reports how often
 retrieval works: the share of test queries (camera 1) whose image pairs in
 ``pairs_query_map.txt`` hold a map image whose centre is within 5 m of the query's true centre.
+
+May import: dglmapsparse; the world's truth files, as an analysis (never a method's input).
 """
 
 import argparse

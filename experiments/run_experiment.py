@@ -18,6 +18,9 @@ missing inputs listed, with how to get them, before any work), split into map an
 triangulated and paired (``cmu.py``), then go through the same study with cameras c0/c1 and
 slice3 validating. Finished stages are reused on a rerun; ``--quick``: the tiny preset, seed 0,
 every method, four budgets.
+
+May import: dglmapsparse and the study's scripts: analysis, baselines, cmu, figures, gnn_study, probe_world,
+table1.
 """
 
 import argparse

@@ -12,8 +12,10 @@ every method at the three thresholds, averaged over the test slices, and whether
 ILP(query) > ILP(map) > Random holds there at every threshold. ``--ilp-budgets`` restricts the
 ILPs to fewer budgets and ``--selection-seeds`` Random to fewer seeds, for a quicker look (the
 range of the Table-1 sizes then ends where Random's curves end, as in the full study); the
-README's table of seeds 0-4 uses the study's defaults. ``--gnn`` adds GNN methods (trained and
+table of seeds 0-4 in docs/studies.md uses the study's defaults. ``--gnn`` adds GNN methods (trained and
 evaluated as ``gnn_study`` does, with ``--gnn-seeds``) and whether each beats ILP(map) there.
+
+May import: dglmapsparse, baselines, gnn_study, run_experiment.
 """
 
 import argparse

@@ -9,6 +9,8 @@ are of the paper's 2.8 × 10⁶ (the full map: the mean over the run's test slic
 (method, slice, seed) curve recall(#kpts) interpolated linearly, averaged over the test slices
 weighted by their queries (the paper's caption), then the mean ± standard deviation over seeds
 (deterministic methods run once: no spread). The paper's numbers come from ``data/paper/table1.json``.
+
+May import: dglmapsparse.
 """
 
 import argparse
@@ -158,7 +160,7 @@ def comparison(got, paper, present):
     return lines
 
 
-# Where the benchmark differs from the paper's, whatever the numbers (README "The synthetic world").
+# Where the benchmark differs from the paper's, whatever the numbers (docs/synthetic-world.md).
 TRAINING = (
     "the GNN rows are trained as experiments/gnn_study.py's STUDY_CONFIG says (batched steps, fewer epochs, L_KC"
     " weighted), not with the paper's one image per step for 20 epochs, and recall comes from this package's fast"
