@@ -5,7 +5,6 @@ checked whole and finite), feature types and feature file paths.
 May import: io_utils.
 """
 
-import logging
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -18,8 +17,6 @@ import quaternion
 from kapture.io.features import FEATURE_FILE_EXTENSION
 
 from ..io_utils import InputError
-
-logger = logging.getLogger(__name__)
 
 
 @dataclass

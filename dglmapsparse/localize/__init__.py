@@ -33,7 +33,6 @@ May import: io_utils, kapture_io, pairs; within localize: inputs, matching, rans
 """
 
 import argparse
-import logging
 import shutil
 import time
 from pathlib import Path
@@ -67,10 +66,9 @@ __all__ = [
     "add_localizer_arguments", "add_arguments", "config", "run",
 ]  # fmt: skip
 
-logger = logging.getLogger(__name__)
-
 
 def localize_fast(m: MapIndex, q: Queries, pairs, conf: LocalizeConfig) -> Localization:
+    """The fast localizer: every query's correspondences (``matching``), then its RANSAC PnP (``ransac``)."""
     import quaternion
 
     t0 = time.time()
