@@ -119,16 +119,22 @@ def _neighbour_matrix(knn, values, heads=1):
     columns j * heads + h of its neighbours j, so that one SpMM with features laid out as
     (N_p * heads, F) (a (N_p, heads, F) tensor, viewed) sums over neighbours and heads at once."""
     n, k = knn.shape
-    cols = (knn[:, None, :] * heads + torch.arange(heads)[None, :, None]).reshape(-1)
-    crow = torch.arange(0, n * k * heads + 1, k * heads)
+    cols = (knn[:, None, :] * heads + torch.arange(heads, device=knn.device)[None, :, None]).reshape(-1)
+    crow = torch.arange(0, n * k * heads + 1, k * heads, device=knn.device)
     return torch.sparse_csr_tensor(crow, cols, values.reshape(-1).contiguous(), size=(n, n * heads))
 
 
 @torch.no_grad()
-def score_points(model, desc_sum, knn):
+def score_points(model, desc_sum, knn, device="cpu"):
     """Every point's score from ``scoring_inputs``: the same equations as ``forward`` over the whole
     map, with g2's neighbourhood a fixed (N_p, k+1) table, so its aggregation is one sparse matrix
-    product (MKL's SpMM) instead of DGL's edge-wise kernels: 4-5x quicker at the paper's size."""
+    product (MKL's SpMM, cuSPARSE's on ``device="cuda"``) instead of DGL's edge-wise kernels:
+    4-5x quicker at the paper's size. Returns the scores on the CPU; the model stays where it was."""
+    if device is not None and torch.device(device).type != "cpu":
+        import copy
+
+        on = copy.deepcopy(model).to(device)
+        return score_points(on, desc_sum.to(device), knn.to(device), device=None)
     import warnings
 
     model.eval()
@@ -156,7 +162,7 @@ def score_points(model, desc_sum, knn):
             summed = torch.addmm(bias, _neighbour_matrix(knn, a, heads), z.view(n * heads, width))
             f_knn = summed if conf.g2 == "gat-sum" else torch.nn.functional.elu(summed / heads)
         else:
-            mean = _neighbour_matrix(knn, torch.full(knn.shape, 1.0 / knn.shape[1]))
+            mean = _neighbour_matrix(knn, torch.full(knn.shape, 1.0 / knn.shape[1], device=knn.device))
             if conf.g2 == "graphconv":  # norm="right": the in-neighbours' mean, weight first (in > out)
                 f = mean @ (f_desc @ g2.weight) + g2.bias
             else:  # SAGEConv("mean"): fc_self(h_i) + fc_neigh(mean of h_j)
@@ -168,7 +174,7 @@ def score_points(model, desc_sum, knn):
             if isinstance(layer, nn.Linear)
             else torch.nn.functional.leaky_relu_(f_knn, layer.negative_slope)
         )
-    return torch.sigmoid_(f_knn).squeeze(-1).numpy()
+    return torch.sigmoid_(f_knn).squeeze(-1).cpu().numpy()
 
 
 def score_map(model, g):

@@ -1,4 +1,5 @@
-"""Score every point of a map with a trained GNN (paper Sec. 3.4), in one pass on the CPU.
+"""Score every point of a map with a trained GNN (paper Sec. 3.4), in one pass (``--device``: the
+CPU, or a GPU where torch sees one).
 
 ``dglmapsparse score --graph G --checkpoint C --out SCORES.npz`` runs the model over the whole
 map at once (``model.score_points``: g1 on each point's descriptor sum, g2 as one sparse product over
@@ -7,7 +8,7 @@ path and ``forward`` give it (tested to 1e-5). Writes ``SCORES.npz``
 (``score``: float32 per point, plus the map's point count and the checkpoint it came from) and
 ``SCORES.png``, the score histogram (the paper finds it close to binary).
 
-May import: checkpoint, graph, io_utils, model.
+May import: checkpoint, devices, graph, io_utils, model.
 """
 
 import argparse
@@ -18,15 +19,16 @@ from pathlib import Path
 import numpy as np
 
 from .checkpoint import model_from_checkpoint
+from .devices import DEVICES, resolve_device
 from .graph import load_meta, load_scoring_inputs
 from .io_utils import InputError, atomic_file, to_json
 
 SCORES_FORMAT = "dglmapsparse-scores/1"
 
 
-def score_inputs(model, inputs, checkpoint="--checkpoint"):
-    """Every point's score from a map's ``scoring_inputs`` (see ``graph.load_scoring_inputs``);
-    ``checkpoint`` names the model's file in errors."""
+def score_inputs(model, inputs, checkpoint="--checkpoint", device="cpu"):
+    """Every point's score from a map's ``scoring_inputs`` (see ``graph.load_scoring_inputs``), on
+    ``device``; ``checkpoint`` names the model's file in errors."""
     from .model import score_points
 
     n_points, width = inputs["desc_sum"].shape
@@ -36,7 +38,7 @@ def score_inputs(model, inputs, checkpoint="--checkpoint"):
         raise InputError(checkpoint, f"a model of {model.in_width}-D descriptors; this map's are {width}-D")
     if inputs["knn"] is None:
         raise InputError("--graph", "its kNN relation has not k+1 in-edges per point: rebuild it with `graph`")
-    return score_points(model, inputs["desc_sum"], inputs["knn"])
+    return score_points(model, inputs["desc_sum"], inputs["knn"], device=device)
 
 
 def write_scores(out, scores, info):
@@ -84,16 +86,17 @@ def histogram(scores, png, title=""):
     plt.close(fig)
 
 
-def main(graph_dir, checkpoint, out):
+def main(graph_dir, checkpoint, out, device="auto"):
+    device = resolve_device(device)
     model, doc = model_from_checkpoint(checkpoint)
     meta = load_meta(graph_dir)
     inputs = load_scoring_inputs(graph_dir)  # not the heterograph: scoring reads no keypoint
     t = time.perf_counter()
-    scores = score_inputs(model, inputs, checkpoint)
+    scores = score_inputs(model, inputs, checkpoint, device)
     seconds = time.perf_counter() - t
     info = dict(graph=str(Path(graph_dir).absolute()), map=meta["map"], map_fingerprint=meta.get("map_fingerprint"),
                 checkpoint=str(Path(checkpoint).absolute()), epoch=doc["epoch"], n_map_points=len(scores),
-                seconds=round(seconds, 3))  # fmt: skip
+                seconds=round(seconds, 3), device=device)  # fmt: skip
     write_scores(out, scores, info)
     print(f"{out}: {len(scores)} points scored in {seconds:.2f} s, {int((scores > 0.1).sum())} above 0.1")
     return scores
@@ -103,7 +106,8 @@ def add_arguments(parser: argparse.ArgumentParser):
     parser.add_argument("--graph", required=True, help="graph folder of the map to score")
     parser.add_argument("--checkpoint", required=True, help="a checkpoint of `dglmapsparse train` (best.pt)")
     parser.add_argument("--out", required=True, help="output scores file (.npz; its histogram goes beside it)")
+    parser.add_argument("--device", default="auto", help=f"one of {DEVICES} or cuda:N (auto: cuda if torch sees one)")
 
 
 def run(args):
-    main(args.graph, args.checkpoint, args.out)
+    main(args.graph, args.checkpoint, args.out, args.device)

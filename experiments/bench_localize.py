@@ -3,9 +3,9 @@
     python experiments/bench_localize.py [--world DIR] [--slice slice1] [--fraction 0.3] [--out DIR]
         [--runs fast-poselib,fast-pycolmap,kapture]
 
-Generates the ``small`` world (seed 0) if DIR does not hold one, sparsifies the slice's map with a
-uniformly random selection of ``fraction`` of its points, then runs ``dglmapsparse evaluate`` on
-the slice's test queries (camera cam1) with each run of ``--runs``:
+Generates the ``small`` world (``--world-seed``, default 0) if DIR does not hold one, sparsifies
+the slice's map with a uniformly random selection of ``fraction`` of its points, then runs
+``dglmapsparse evaluate`` on the slice's test queries (camera cam1) with each run of ``--runs``:
 
 - ``fast-poselib``: ``--localizer fast --ransac poselib`` (PoseLib's LO-RANSAC);
 - ``fast-pycolmap``: ``--localizer fast --ransac pycolmap`` (pycolmap's, as kapture-localization);
@@ -127,10 +127,10 @@ def warm_page_cache(*folders):
                         pass
 
 
-def main(world, slice_name, fraction, out, seed=0, runs=("fast-poselib", "fast-pycolmap", "kapture")):
+def main(world, slice_name, fraction, out, seed=0, runs=("fast-poselib", "fast-pycolmap", "kapture"), world_seed=0):
     world = Path(world)
     if not (world / slice_name / "map").is_dir():
-        synth.main("small", 0, world)
+        synth.main("small", world_seed, world)
     sl = world / slice_name
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -203,6 +203,7 @@ if __name__ == "__main__":
         "--runs", default="fast-poselib,fast-pycolmap,kapture", help=f"comma-separated, of {list(RUNS)}"
     )
     parser.add_argument("--out", help="work folder (default: a temporary one, removed afterwards)")
+    parser.add_argument("--world-seed", type=int, default=0, help="of the small world generated when --world has none")
     args = parser.parse_args()
     runs = tuple(args.runs.split(","))
     unknown = sorted(set(runs) - set(RUNS))
@@ -210,7 +211,7 @@ if __name__ == "__main__":
         parser.error(f"unknown runs {unknown}; choose from {list(RUNS)}")
     tmp = None if args.out else tempfile.mkdtemp(prefix="bench_localize-")
     try:
-        main(args.world, args.slice, args.fraction, args.out or tmp, runs=runs)
+        main(args.world, args.slice, args.fraction, args.out or tmp, runs=runs, world_seed=args.world_seed)
     finally:
         if tmp:
             shutil.rmtree(tmp, ignore_errors=True)

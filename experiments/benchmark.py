@@ -10,6 +10,9 @@ cost), whole-map scoring (``score``, cold and warm), ILP(map) at two budgets wit
 (``ilp``), the sparsified export of the larger budget's ``lp-round`` selection (``export``), and its
 evaluation with the fast localizer on the held-out camera's queries (``localize``); at size 1 also
 with kapture-localization's scripts (``localize-kapture``) for the ratio and the recall check.
+Then on the full map: the matching of those queries against its float32 floor and the batched
+reference (``match``), and their localization by the fast localizer (pycolmap, PoseLib) and by
+kapture-localization's scripts at size 1 (``localize-full``), both from experiments/bench_matching.py.
 
 Each stage runs in its own process: its time is the stage's work (imports excluded), its memory the
 process's peak RSS (``os.wait4``). Finished stages are reused from ``OUT/scale-S/STAGE.json`` when the
@@ -179,8 +182,25 @@ def stage_localize(d, scale, conf, localizer="fast", ransac="pycolmap"):
                 n_localized=rec["n_localized"], n_kpts=rec["n_kpts"])  # fmt: skip
 
 
+def stage_match(d, scale, conf):
+    import bench_matching
+
+    r = bench_matching.matching(d / "world" / "slice0", [conf.test_camera])
+    return dict(seconds=r["seconds"]["float32"], **r)
+
+
+def stage_localize_full(d, scale, conf):
+    import bench_matching
+
+    runs = bench_matching.localization(d / "world" / "slice0", [conf.test_camera], ("fast", "fast-poselib", "kapture"),
+                                       d / "full")  # fmt: skip
+    return dict(seconds=runs["fast"]["seconds"], runs=runs)
+
+
 def run_stage(name, d, scale, conf):
     base, _, arg = name.partition(":")
+    if base == "localize-full":
+        return stage_localize_full(d, scale, conf)
     if base == "ilp":
         solver, k = arg.rsplit("@", 1)
         return stage_ilp(d, scale, conf, solver, int(k))
@@ -199,6 +219,7 @@ def stage_names(conf, reference, exact):
     solvers = [s for s in conf.solvers if exact or s == "lp-round"]
     names += [f"ilp:{s}@{k}" for k in range(len(conf.budgets)) for s in solvers]
     names += ["export", "localize", "localize-poselib"] + (["localize-kapture"] if reference else [])
+    names += ["match"] + (["localize-full"] if reference else [])  # the full map: matching's own costs
     return names
 
 
@@ -319,6 +340,10 @@ def markdown(by_scale, machine):
             elif stage == "epoch":
                 note = f"{x['steps']} steps of {x['images_per_step']} images"
             lines.append(f"| {label} | {fmt_s(row_seconds(r, stage, key))} | {x['peak_gb']:.2f} GB | {note} |")
+        if "match" in r and "localize-full" in r:
+            import bench_matching
+
+            lines += ["", *bench_matching.markdown_rows(r["match"], r["localize-full"]["runs"]), ""]
         for name, x in r.items():
             if name.startswith("ilp:"):
                 solver, k = name[4:].rsplit("@", 1)

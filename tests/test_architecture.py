@@ -20,7 +20,7 @@ MAX_LINES = 450
 # one above: kapture I/O -> stages on kapture folders -> graph schema -> graph and model ->
 # sampling and checkpoints -> scoring -> selection and labels -> training -> command line.
 LAYERS = [
-    ["io_utils", "config"],
+    ["io_utils", "config", "devices"],
     ["kapture_io"],
     ["pairs", "kcover", "triangulate", "localize_reference", "localize", "sparsify", "evaluate", "synth", "plot_world"],
     ["schema"],

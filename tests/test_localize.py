@@ -125,11 +125,15 @@ def test_mutual_matches_equal_kapture_matcher_in_batches():
     pair_q, pair_m = np.array([0, 0, 1, 1, 2, 2, 2]), np.array([0, 1, 2, 3, 0, 1, 2])
     q_start = np.cumsum([0] + [len(d) for d in q])
     m_start = np.cumsum([0] + [len(d) for d in m])
-    got = localize.mutual_matches(np.concatenate(q), q_start, np.concatenate(m), m_start, pair_q, pair_m, 1500)
-    for p, (i, j) in enumerate(zip(pair_q, pair_m)):
-        ref = MatchPairNnTorch(use_cuda=False).match_descriptors(q[i], m[j])[:, :2].astype(int)
-        ours = got[got[:, 0] == p][:, 1:] - [0, m_start[j]]
-        assert sorted(map(tuple, ours)) == sorted(map(tuple, ref)), p
+    qd, md = np.concatenate(q), np.concatenate(m)
+    for got in (
+        localize.reference_mutual_matches(qd, q_start, md, m_start, pair_q, pair_m, 1500),
+        localize.mutual_matches(qd, q_start, md, m_start, pair_q, pair_m, block=200),
+    ):
+        for p, (i, j) in enumerate(zip(pair_q, pair_m)):
+            ref = MatchPairNnTorch(use_cuda=False).match_descriptors(q[i], m[j])[:, :2].astype(int)
+            ours = got[got[:, 0] == p][:, 1:] - [0, m_start[j]]
+            assert sorted(map(tuple, ours)) == sorted(map(tuple, ref)), p
 
 
 def test_first_unique_is_the_sequential_greedy():

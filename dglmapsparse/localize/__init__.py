@@ -6,8 +6,9 @@ on the image pairs) → ``kapture_pycolmap_localize.py`` (2D-3D correspondences 
 observations, RANSAC PnP with pycolmap). It is what a user of the paper runs, and the reference.
 
 ``fast`` (default): the same steps in one process, for sweeps that localize thousands of queries
-dozens of times: the map's kept keypoints (those observing a point) are matched to each query's
-keypoints by a batched torch matmul with the mutual check, correspondences are deduplicated as
+dozens of times: the map images' keypoints are matched to each query's keypoints by exact mutual
+nearest neighbours at about the cost of the similarity products (``mnn``: float32, or bfloat16 /
+float16 where certified and quicker; ``--device cuda`` on a GPU), correspondences are deduplicated as
 kapture-localization's default (``ignore``: each query keypoint and each 3D point used once, in
 pair order), and the pose comes from a RANSAC PnP with the same options (``--ransac``):
 ``pycolmap`` (default: the very call kapture-localization makes, so ``fast`` reproduces the
@@ -25,11 +26,14 @@ experiments/bench_localize.py and tests/test_poselib.py).
 query features — what ``graph --queries`` reads for labels and ILP(query).
 
 The parts: ``inputs`` (options, the map and the queries as the localizers read them, the
-``Localization`` they return), ``matching`` (the fast localizer's correspondences), ``ransac``
+``Localization`` they return), ``rounding`` (error bounds, precisions, exact arithmetic), ``mnn``
+(exact mutual nearest neighbours), ``matching`` (the fast
+localizer's correspondences), ``ransac``
 (its PnP RANSACs), ``kapture_pipeline`` (the kapture localizer); here, ``localize`` and the
 command line. Every name is importable from ``dglmapsparse.localize``.
 
-May import: io_utils, kapture_io, pairs; within localize: inputs, matching, ransac, kapture_pipeline.
+May import: devices, io_utils, kapture_io, pairs; within localize: inputs, rounding, mnn, matching, ransac,
+kapture_pipeline.
 """
 
 import argparse
@@ -41,12 +45,22 @@ import kapture
 import kapture.io.csv as kcsv
 import numpy as np
 
+from ..devices import DEVICES, resolve_device, worker_count
 from ..io_utils import InputError, atomic_dir
 from ..kapture_io import feature_config, write_kapture
 from ..pairs import MAX_UNKNOWN_SHARE, read_pairs
 from .inputs import LOCALIZERS, RANSACS, Localization, LocalizeConfig, MapIndex, Queries, read_map, read_queries
 from .kapture_pipeline import kapture_inliers, localize_kapture, write_query_kapture
-from .matching import Correspondences, correspondences, first_unique, mutual_matches
+from .matching import (
+    Correspondences,
+    MatchingInputs,
+    correspondences,
+    first_unique,
+    matching_inputs,
+    mutual_matches,
+    reference_mutual_matches,
+)
+from .mnn import MatchStats, product_floor
 from .ransac import (
     MIN_INLIERS,
     POSELIB_MODELS,
@@ -57,18 +71,23 @@ from .ransac import (
     pycolmap_solver,
     solver,
 )
+from .rounding import PRECISIONS
 
 __all__ = [
     "LOCALIZERS", "RANSACS", "Localization", "LocalizeConfig", "MapIndex", "Queries", "read_map", "read_queries",
-    "kapture_inliers", "localize_kapture", "write_query_kapture", "Correspondences", "correspondences",
-    "first_unique", "mutual_matches", "MIN_INLIERS", "POSELIB_MODELS", "SOLVERS", "estimate_poses", "poselib_solver",
-    "poses_agree", "pycolmap_solver", "solver", "localize_fast", "localize", "write_localized", "main",
-    "add_localizer_arguments", "add_arguments", "config", "run",
+    "kapture_inliers", "localize_kapture", "write_query_kapture", "Correspondences", "MatchingInputs",
+    "matching_inputs", "correspondences", "first_unique",
+    "mutual_matches", "reference_mutual_matches", "PRECISIONS", "MatchStats", "product_floor", "MIN_INLIERS",
+    "POSELIB_MODELS", "SOLVERS", "estimate_poses", "poselib_solver", "poses_agree", "pycolmap_solver", "solver",
+    "localize_fast", "localize", "write_localized", "main", "add_localizer_arguments", "add_arguments", "config",
+    "run",
 ]  # fmt: skip
 
 
 def localize_fast(m: MapIndex, q: Queries, pairs, conf: LocalizeConfig) -> Localization:
-    """The fast localizer: every query's correspondences (``matching``), then its RANSAC PnP (``ransac``)."""
+    """The fast localizer: every query's correspondences (``matching``: exact mutual nearest
+    neighbours, on torch's threads), then their RANSAC PnPs (``ransac``) on the worker threads. The
+    two phases do not overlap: RANSAC threads beside torch's slowed the products by half here."""
     import quaternion
 
     t0 = time.time()
@@ -76,6 +95,7 @@ def localize_fast(m: MapIndex, q: Queries, pairs, conf: LocalizeConfig) -> Local
     c = correspondences(m, q, pairs, conf)
     t1 = time.time()
     results = estimate_poses(c, m, q, conf, solve)
+    stats = c.stats
     poses, n_matches, n_inliers = {}, {}, {}
     inlier_mask = np.zeros(len(c.query), dtype=bool)
     for i, (name, ret) in enumerate(zip(q.names, results)):
@@ -88,7 +108,12 @@ def localize_fast(m: MapIndex, q: Queries, pairs, conf: LocalizeConfig) -> Local
         n_inliers[name] = int(mask.sum())
         inlier_mask[lo:hi] = mask
     inliers = {"query": c.query[inlier_mask], "keypoint": c.keypoint[inlier_mask], "point": c.point[inlier_mask]}
-    info = {"ransac": conf.ransac, "ransac_seconds": time.time() - t1}
+    info = {
+        "ransac": conf.ransac, "matching_seconds": stats.seconds, "product_seconds": stats.product_seconds,
+        "precision": stats.precision, "rechecked": stats.rechecked, "calibration": stats.calibration,
+        "correspondence_seconds": t1 - t0, "ransac_seconds": time.time() - t1,
+        "workers": worker_count(conf.workers), "device": resolve_device(conf.device),
+    }  # fmt: skip
     return Localization(list(q.names), poses, n_matches, n_inliers, inliers, time.time() - t0, info)
 
 
@@ -187,6 +212,24 @@ def add_localizer_arguments(parser: argparse.ArgumentParser):
         choices=RANSACS,
         help=f"the fast localizer's RANSAC PnP (default {LocalizeConfig.ransac}); kapture's runs pycolmap's",
     )
+    parser.add_argument(
+        "--workers",
+        type=int,
+        default=0,
+        help="fast localizer: threads for matching and RANSAC (default 0: one per core)",
+    )
+    parser.add_argument(
+        "--device",
+        default="auto",
+        help=f"fast localizer's matching: one of {DEVICES} or cuda:N (auto: cuda if present)",
+    )
+    parser.add_argument(
+        "--matching-precision",
+        choices=PRECISIONS,
+        default="auto",
+        help="fast localizer: the similarity products' type; the matches are the exact ones whatever it is "
+        "(auto: float32, or a reduced type where this machine has units for it and it is quicker)",
+    )
 
 
 def add_arguments(parser: argparse.ArgumentParser):
@@ -200,9 +243,11 @@ def config(args):
     # kapture_pycolmap_localize.py has no other RANSAC: say so rather than quietly run pycolmap's
     if args.localizer == "kapture" and args.ransac not in (None, "pycolmap"):
         raise InputError(f"--ransac {args.ransac}", "the kapture localizer runs pycolmap's RANSAC only")
+    worker_count(args.workers), resolve_device(args.device)  # refused here, before any reading
     return LocalizeConfig(
-        max_error=args.max_error, max_num_trials=args.max_trials, ransac=args.ransac or LocalizeConfig.ransac
-    )
+        max_error=args.max_error, max_num_trials=args.max_trials, ransac=args.ransac or LocalizeConfig.ransac,
+        workers=args.workers, device=args.device, precision=args.matching_precision,
+    )  # fmt: skip
 
 
 def run(args):

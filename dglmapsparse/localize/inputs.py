@@ -42,9 +42,12 @@ class LocalizeConfig:
     min_num_trials: int = 1000
     max_num_trials: int = 100000
     confidence: float = 0.9999
-    max_scores: int = 2**25  # similarities, and gathered descriptor entries, per matching batch (128 MB)
-    workers: int = 0  # threads for RANSAC (0: one per core); fast localizer only
-    ransac: str = "pycolmap"  # fast localizer only: "pycolmap" (the reference's) or "poselib" (quicker)
+    # the fast localizer only:
+    precision: str = "auto"  # matching products: float32, or a reduced type where certified and quicker
+    device: str = "auto"  # matching's torch device: cuda when torch sees one
+    workers: int = 0  # threads for matching (torch's) and RANSAC (0: one per core)
+    ransac: str = "pycolmap"  # "pycolmap" (the reference's) or "poselib" (quicker)
+    matcher: str = "exact"  # "exact" (localize.mnn) or "reference" (the batched float32 matcher it replaced)
 
 
 @dataclass

@@ -1,15 +1,21 @@
-"""The fast localizer's 2D-3D correspondences: mutual nearest neighbours of the query and map
-keypoints over every retrieved image pair (batched torch products), deduplicated as
-kapture-localization's default strategy does (``first_unique``).
+"""The fast localizer's 2D-3D correspondences: exact mutual nearest neighbours of the query and
+map keypoints over every retrieved image pair (``mnn``), deduplicated as kapture-localization's
+default strategy does (``first_unique``). ``reference_mutual_matches`` is the batched float32
+matcher the fast localizer used before ``mnn``, kept as the yardstick that tests and
+experiments/benchmark.py hold ``mnn`` to.
 
-May import: localize.inputs.
+May import: devices, localize.inputs, localize.mnn.
 """
 
+import time
 from dataclasses import dataclass
+from typing import Optional
 
 import numpy as np
 
+from ..devices import resolve_device, torch_threads
 from .inputs import LocalizeConfig, MapIndex, Queries, _read_map_features, _read_query_features
+from .mnn import MatchStats, mutual_matches
 
 
 def _stack(counts):
@@ -18,8 +24,9 @@ def _stack(counts):
     return start
 
 
-def mutual_matches(q_desc, q_start, m_desc, m_start, pair_q, pair_m, max_scores):
-    """Mutual nearest neighbours (dot product) for every (query, map image) pair, batched.
+def reference_mutual_matches(q_desc, q_start, m_desc, m_start, pair_q, pair_m, max_scores=2**25):
+    """Mutual nearest neighbours (dot product) for every (query, map image) pair, batched in float32
+    (pairs with keypoints on both sides only); torch's first index on ties of the rounded values.
 
     Returns (pair index, query keypoint, map row) of every mutual match. Pairs are sorted by size
     so that each padded batch wastes little; a batch holds at most ``max_scores`` similarities, and
@@ -98,40 +105,75 @@ class Correspondences:
     point: np.ndarray
     bounds: np.ndarray
     xy: list  # per query, its keypoints' pixel coordinates
+    stats: Optional[MatchStats] = None  # the matching's precision and times
 
 
-def correspondences(m: MapIndex, q: Queries, pairs, conf: LocalizeConfig) -> Correspondences:
+@dataclass
+class MatchingInputs:
+    """What matching reads: every paired image's descriptors stacked (image i's rows
+    ``start[i]:start[i + 1]``), the point each map keypoint observes (-1: none), the query
+    keypoints' pixels, and the pairs (query, map image among the paired ones, rank in the pairs file)."""
+
+    q_desc: np.ndarray
+    q_start: np.ndarray
+    q_xy: list
+    m_desc: np.ndarray
+    m_start: np.ndarray
+    m_point: np.ndarray
+    pair_q: np.ndarray
+    pair_m: np.ndarray  # index into the map's images
+    pair_m_local: np.ndarray  # index into the paired images (m_start)
+    rank: np.ndarray
+
+
+def matching_inputs(m: MapIndex, q: Queries, pairs) -> MatchingInputs:
     map_index = {n: i for i, n in enumerate(m.names)}
     pair_q, pair_m, rank = [], [], []
     for qi, name in enumerate(q.names):
         for r, other in enumerate(pairs.get(name, [])):
             pair_q.append(qi), pair_m.append(map_index[other]), rank.append(r)
     pair_q, pair_m, rank = (np.asarray(a, dtype=np.int64) for a in (pair_q, pair_m, rank))
-    # only the map images some query is paired with are read; pair_m becomes an index into them
+    # only the map images some query is paired with are read; pair_m_local indexes them
     paired, pair_m_local = np.unique(pair_m, return_inverse=True)
     m_desc, m_point = _read_map_features(m, paired)
     m_start = _stack([len(d) for d in m_desc])
     q_xy, q_desc = _read_query_features(q)
     q_start = _stack([len(d) for d in q_desc])
     has_data = (m_start[pair_m_local + 1] > m_start[pair_m_local]) & (q_start[pair_q + 1] > q_start[pair_q])
-    pair_q, pair_m, pair_m_local, rank = pair_q[has_data], pair_m[has_data], pair_m_local[has_data], rank[has_data]
+    # rebinding drops the per-image arrays: a paper-size slice's 700 query images hold 1.3 GB of
+    # descriptors, which would otherwise be held twice
+    q_desc, m_desc, m_point = np.concatenate(q_desc), np.concatenate(m_desc), np.concatenate(m_point)
+    keep = (pair_q[has_data], pair_m[has_data], pair_m_local[has_data], rank[has_data])
+    return MatchingInputs(q_desc, q_start, q_xy, m_desc, m_start, m_point, *keep)
 
-    # rebinding drops the per-image arrays while matching runs: a paper-size slice's 700 query
-    # images hold 1.3 GB of descriptors, which would otherwise be held twice
-    q_desc, m_desc = np.concatenate(q_desc), np.concatenate(m_desc)
-    matches = mutual_matches(q_desc, q_start, m_desc, m_start, pair_q, pair_m_local, conf.max_scores)
+
+def correspondences(m: MapIndex, q: Queries, pairs, conf: LocalizeConfig) -> Correspondences:
+    """Every query's deduplicated 2D-3D correspondences."""
+    x = matching_inputs(m, q, pairs)
+    stats = MatchStats()
+    with torch_threads(conf.workers):
+        if conf.matcher == "reference":  # the yardstick: pairs with keypoints on both sides already
+            t = time.perf_counter()
+            matches = reference_mutual_matches(x.q_desc, x.q_start, x.m_desc, x.m_start, x.pair_q,
+                                               x.pair_m_local)  # fmt: skip
+            stats.seconds += time.perf_counter() - t
+        else:
+            matches = mutual_matches(
+                x.q_desc, x.q_start, x.m_desc, x.m_start, x.pair_q, x.pair_m_local, conf.precision,
+                resolve_device(conf.device), stats,
+            )  # fmt: skip
     pair, kp, row = matches[:, 0], matches[:, 1], matches[:, 2]
-    point = np.concatenate(m_point)[row]
+    point = x.m_point[row]
     seen = point >= 0  # a match to a keypoint observing no point gives no 2D-3D correspondence
     pair, kp, row, point = pair[seen], kp[seen], row[seen], point[seen]
-    query = pair_q[pair]
+    query = x.pair_q[pair]
     # kapture lists a pair's matches by keypoint of the image whose name sorts first
-    map_first = np.array([m.names[j] < q.names[i] for i, j in zip(pair_q, pair_m)], dtype=bool)
-    within = np.where(map_first[pair], row - m_start[pair_m_local[pair]], kp)
-    order = np.lexsort((within, rank[pair], query))
+    map_first = np.array([m.names[j] < q.names[i] for i, j in zip(x.pair_q, x.pair_m)], dtype=bool)
+    within = np.where(map_first[pair], row - x.m_start[x.pair_m_local[pair]], kp)
+    order = np.lexsort((within, x.rank[pair], query))
     query, kp, point = query[order], kp[order], point[order]
-    base = np.int64(max(len(m.points_xyz), int(q_start[-1])) + 1)
+    base = np.int64(max(len(m.points_xyz), int(x.q_start[-1])) + 1)
     keep = first_unique(query * base + kp, query * base + point)
     query, kp, point = query[keep], kp[keep], point[keep]
     bounds = np.searchsorted(query, np.arange(len(q.names) + 1))
-    return Correspondences(query, kp, point, bounds, q_xy)
+    return Correspondences(query, kp, point, bounds, x.q_xy, stats)

@@ -2,14 +2,14 @@
 reference) or PoseLib's LO-RANSAC on the same problem, run over threads; and ``poses_agree``, how
 two localizers' poses are compared.
 
-May import: io_utils, localize.inputs, localize.matching.
+May import: devices, io_utils, localize.inputs, localize.matching.
 """
 
-import os
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
+from ..devices import worker_count
 from ..io_utils import InputError
 from .inputs import RANSACS, LocalizeConfig, MapIndex, Queries
 from .matching import Correspondences
@@ -114,7 +114,7 @@ def estimate_poses(c: Correspondences, m: MapIndex, q: Queries, conf: LocalizeCo
 
     # RANSAC is most of the time; pycolmap and PoseLib both release the GIL, and each query's result
     # is the same as in a serial loop (both seed their RANSAC per call)
-    with ThreadPoolExecutor(conf.workers or os.cpu_count()) as pool:
+    with ThreadPoolExecutor(worker_count(conf.workers)) as pool:
         return list(pool.map(pnp, range(len(q.names))))
 
 

@@ -1,0 +1,122 @@
+"""How far a computed similarity can be from the exact one, and exact arithmetic where that is too
+far to tell: the precisions the matcher's products may run in (float32, bfloat16, float16), their
+rounding-error bounds (Higham's gamma_n for a dot product of n terms in any summation order; for the
+reduced types also the inputs' and the output's rounding, and float16's subnormals), which of them
+this machine may run quicker (CPU flags of AMX / AVX-512 BF16 / FP16 units, or a GPU), the
+descriptors as each precision sees them, and the exact argmax of a few entries (float64 products
+of float32 values, ``fractions.Fraction`` where float64 cannot tell; exact ties to the lowest index).
+
+May import: nothing of the package.
+"""
+
+from fractions import Fraction
+from pathlib import Path
+
+import numpy as np
+import torch
+
+PRECISIONS = ("auto", "float32", "bfloat16", "float16")
+DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16, "float64": torch.float64}
+UNIT_ROUNDOFF = {"float32": 2.0**-24, "bfloat16": 2.0**-8, "float16": 2.0**-11, "float64": 2.0**-53}
+# CPU flags (/proc/cpuinfo) of units that make the reduced type's products quicker than float32's
+CPU_FLAGS = {"bfloat16": ("amx_bf16", "avx512_bf16"), "float16": ("amx_fp16", "avx512_fp16")}
+FP16_SUBNORMAL = 2.0**-25  # half the spacing of float16's subnormals: their absolute rounding error
+SLACK = 1 + 2.0**-20  # float64 margins: room for their own rounding
+
+
+def gamma(n, u):
+    return n * u / (1 - n * u)
+
+
+def error_bound(precision, dim):
+    """(rel, abs): |computed - exact| <= rel |q| |m| + abs for one similarity of ``dim``-D vectors of
+    norms |q|, |m| <= 1 (the reduced types see descriptors scaled so), products in ``precision``.
+    float32/float64: accumulation only. Reduced: both inputs rounded (u each), float32
+    accumulation, output rounded (u), float16's subnormals an absolute error each."""
+    if precision in ("float32", "float64"):
+        return gamma(dim, UNIT_ROUNDOFF[precision]), 0.0
+    u, g = UNIT_ROUNDOFF[precision], gamma(dim, UNIT_ROUNDOFF["float32"])
+    inputs = 2 * u + u * u
+    accumulated = g * (1 + u) ** 2
+    rel = inputs + accumulated + u * (1 + inputs + accumulated)
+    tiny = FP16_SUBNORMAL if precision == "float16" else 0.0
+    # a subnormal input's error times the other vector's entries (sum of |entries| <= sqrt(dim)),
+    # and the output's own subnormal rounding
+    return rel, tiny * (1 + u) * 2 * dim**0.5 * (1 + g) + dim * tiny * tiny + tiny
+
+
+def cpu_flags(path="/proc/cpuinfo"):
+    try:
+        for line in Path(path).read_text().splitlines():
+            if line.startswith("flags"):
+                return set(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    return set()
+
+
+def candidate_precisions(precision, device):
+    """The precisions worth timing: float32 always; a reduced one on a GPU or where the CPU has units for it."""
+    if precision != "auto":
+        return [precision]
+    if torch.device(device).type == "cuda":
+        return ["float32", "bfloat16", "float16"]
+    flags = cpu_flags()
+    return ["float32"] + [p for p, names in CPU_FLAGS.items() if flags & set(names)]
+
+
+class Descriptors:
+    """Query and map descriptors: float32 on the host (for the exact decisions) and on the device,
+    the reduced types (scaled to norms <= 1) on the device as needed; their norms."""
+
+    def __init__(self, q_desc, m_desc, device):
+        self.device = torch.device(device)
+        self.host = {"q": np.asarray(q_desc, dtype=np.float32), "m": np.asarray(m_desc, dtype=np.float32)}
+        self.q = {"float32": torch.as_tensor(self.host["q"]).to(self.device)}
+        self.m = {"float32": torch.as_tensor(self.host["m"]).to(self.device)}
+        # float32 norms are within 128 x 2^-24 of exact (relative): 2^-16 more covers them
+        self.q_norm = torch.linalg.vector_norm(self.q["float32"], dim=1) * (1 + 2.0**-16)
+        self.m_norm = torch.linalg.vector_norm(self.m["float32"], dim=1) * (1 + 2.0**-16)
+        self.scale = {"float32": (1.0, 1.0)}
+        self.cache = {}
+
+    def get(self, precision):
+        if precision not in self.q:
+            sq = 1.0 / max(float(self.q_norm.max()) if len(self.q_norm) else 1.0, 1e-30)
+            sm = 1.0 / max(float(self.m_norm.max()) if len(self.m_norm) else 1.0, 1e-30)
+            self.q[precision] = (self.q["float32"] * sq).to(DTYPES[precision])
+            self.m[precision] = (self.m["float32"] * sm).to(DTYPES[precision])
+            self.scale[precision] = (sq, sm)
+        return self.q[precision], self.m[precision], self.scale[precision]
+
+    def dots64(self, q_rows, m_rows):
+        """Float64 dot products of query rows and map rows, pairwise (exact products, float64 sums)."""
+        q, m = self.host["q"][q_rows].astype(np.float64), self.host["m"][m_rows].astype(np.float64)
+        return np.einsum("ij,ij->i", q, m)
+
+    def exact(self, q_row, m_row):
+        """The exact dot product (a Fraction); equal descriptors are computed once."""
+        qv, mv = self.host["q"][q_row], self.host["m"][m_row]
+        key = (qv.tobytes(), mv.tobytes())
+        if key not in self.cache:
+            pairs = zip(qv.tolist(), mv.tolist())
+            self.cache[key] = sum((Fraction(x) * Fraction(y) for x, y in pairs), Fraction(0))
+        return self.cache[key]
+
+
+def exact_best(d, owners, q_rows, m_rows, values, bound, n_owners, lowest):
+    """For each owner, the entry of the exact maximum among its entries (float64 ``values``, each
+    within ``bound`` of exact; exact ties: lowest ``lowest``); every owner has entries."""
+    best = np.full(n_owners, -np.inf)
+    np.maximum.at(best, owners, values)
+    near = values >= best[owners] - 2 * bound * SLACK
+    count = np.bincount(owners[near], minlength=n_owners)
+    pick = np.full(n_owners, -1, dtype=np.int64)
+    single = np.flatnonzero(near & (count[owners] == 1))
+    pick[owners[single]] = single
+    for o in np.flatnonzero(count > 1):  # float64 cannot tell: exact arithmetic
+        entries = np.flatnonzero(near & (owners == o))
+        exact = [d.exact(q_rows[k], m_rows[k]) for k in entries]
+        top = max(exact)
+        pick[o] = min((lowest[k], k) for k, e in zip(entries, exact) if e == top)[1]
+    return pick
