@@ -286,7 +286,8 @@ def product_floor(q_desc, q_start, m_desc, m_start, pair_q, pair_m, device="cpu"
         n, w = int((q_hi - q_lo)[k].max()), int((m_hi - m_lo)[k].max())
         rows_q = np.minimum(q_lo[k][:, None] + np.arange(n), len(q) - 1)
         rows_m = np.minimum(m_lo[k][:, None] + np.arange(w), len(m) - 1)
-        padded.append((q[torch.as_tensor(rows_q)], m[torch.as_tensor(rows_m)].transpose(1, 2)))
+        rows_q, rows_m = torch.as_tensor(rows_q, device=d.device), torch.as_tensor(rows_m, device=d.device)
+        padded.append((q[rows_q], m[rows_m].transpose(1, 2)))
     t = time.perf_counter()
     for a, bt in padded:
         out = buf[: a.numel() // a.shape[-1] * bt.shape[-1]].view(*a.shape[:-1], bt.shape[-1])
@@ -331,6 +332,8 @@ def mutual_matches(q_desc, q_start, m_desc, m_start, pair_q, pair_m, precision="
         return np.stack([k[pb], i, m_lo[k][pb] + j], axis=1)
 
     out = []
+    if d.device.type == "cuda":  # TF32 products would break float32's error bound
+        torch.backends.cuda.matmul.allow_tf32 = False
     candidates = candidate_precisions(precision, device)
     chosen = candidates[0]
     if len(candidates) > 1:  # each on a spread of batches: the quickest that gives float32's matches
