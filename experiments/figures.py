@@ -30,6 +30,7 @@ import table1
 from dglmapsparse import evaluate, graph, select_points, sparsify, synth
 
 KEYS = tuple(evaluate.THRESHOLDS)
+PAPER_GRAPH_SIZES = table1.PAPER.parent / "graph_sizes.json"  # the appendix's table
 
 
 def _plt():
@@ -216,8 +217,8 @@ def fig7(out, world, records, name, budget, png, seed=0):
 def graph_sizes(out, slices):
     """Markdown: nodes and edges by type per slice (the appendix's table), and scoring time."""
     out = Path(out)
-    lines = ["| slice | points | keypoints | images | visibility edges | kNN edges | containing edges |"
-             " whole-map scoring s (per model, over seeds) |", "|---" * 8 + "|"]  # fmt: skip
+    lines = ["| slice | points | keypoints | images | keypoints per image | visibility edges | kNN edges |"
+             " containing edges | whole-map scoring s (per model, over seeds) |", "|---" * 9 + "|"]  # fmt: skip
     for name in slices:
         g, _ = graph.load_graph(out / "graphs" / name)
         times = {}
@@ -228,9 +229,21 @@ def graph_sizes(out, slices):
             f"{m} {min(t):.2f}–{max(t):.2f}" if len(t) > 1 else f"{m} {t[0]:.2f}" for m, t in times.items()
         )
         cells = [g.num_nodes(t) for t in ("point", "keypoint", "image")]
+        cells += [round(cells[1] / max(cells[2], 1))]
         cells += [g.num_edges(e) for e in (graph.VISIBILITY, graph.KNN, graph.CONTAINING)]
         lines.append(f"| {name} | " + " | ".join(f"{c:,}" for c in cells) + f" | {scored or '– (not scored)'} |")
     lines += ["", "(kNN edges include one self-loop per point; keypoints = visibility = containing edges.)"]
+    paper = json.loads(PAPER_GRAPH_SIZES.read_text())
+    col = {c: np.array([row[i] for row in paper["rows"]], float) for i, c in enumerate(paper["columns"])}
+    per_image = col["V_k"] / col["V_m"]
+    lines += [
+        "",
+        f"The paper's {len(per_image)} test slices (data/paper/graph_sizes.json): points {col['V_p'].min():,.0f}–"
+        f"{col['V_p'].max():,.0f}, keypoints {col['V_k'].min():,.0f}–{col['V_k'].max():,.0f}, map images "
+        f"{col['V_m'].min():,.0f}–{col['V_m'].max():,.0f}, keypoints per image {per_image.min():,.0f}–"
+        f"{per_image.max():,.0f}, whole-map processing {col['time_ms'].min() / 1e3:.1f}–"
+        f"{col['time_ms'].max() / 1e3:.1f} s (its GPU).",
+    ]
     return lines
 
 

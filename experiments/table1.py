@@ -118,6 +118,10 @@ def markdown(records, methods=None, paper=None, setting="synthetic"):
         )
     if note:
         lines += ["", f"Provenance: {note}"]
+    lines += ["", "# Measured − the paper, per cell", ""]
+    lines += differences(got, paper, present) + [""]
+    lines += ["", "# The paper's claims, measured", ""]
+    lines += claims(got, paper, present) + [""]
     lines += ["", "# Orderings, measured against the paper", ""]
     lines += comparison(got, paper, present) + [""]
     lines += paragraphs(got, paper, present, at, setting)
@@ -126,6 +130,82 @@ def markdown(records, methods=None, paper=None, setting="synthetic"):
 
 def _paper_cell(v):
     return "–" if v is None else f"{v:.3f}"
+
+
+def differences(got, paper, present):
+    """The measured mean minus the paper's number, per cell of the rows both tables hold. The sizes
+    are the same fractions of each full map, not the same #kpts."""
+    lines = _header(paper["sizes_kpts"], lambda x: f"{x / 1e4:g} × 10⁴")
+    for m in present:
+        row = paper["rows"].get(m)
+        if row is None:
+            continue
+        cells = []
+        for k in KEYS:
+            for j in range(4):
+                mean, theirs = got[k][m][0][j], row[k][j]
+                cells.append("–" if theirs is None or np.isnan(mean) else f"{round(mean - theirs, 3) + 0.0:+.3f}")
+        lines.append(f"| {ROWS[m]} | " + " | ".join(cells) + " |")
+    return lines
+
+
+# (claim, [(better, worse), ...]): the orderings the paper's text and tables state
+CLAIMS = (
+    ("GATConv > GraphConv", [("gat-sum", "graphconv")]),
+    ("GATConv > SAGEConv", [("gat-sum", "sage")]),
+    ("full loss > L_BCE only", [("gat-sum", "gat-sum-bce-only")]),
+    ("L_BCE only > L_KC only", [("gat-sum-bce-only", "gat-sum-kc-only")]),
+    ("every GNN > ILP(map)", [(m, "ilp-map") for m in ("graphconv", "sage", "gat-sum", "gat-mean")]),
+    ("ILP(map) > Random", [("ilp-map", "random")]),
+    ("ILP(query) > ILP(map)", [("ilp-query", "ilp-map")]),
+    ("sum of heads > mean of heads (appendix figure)", [("gat-sum", "gat-mean")]),
+)
+
+
+def _holds(values, pairs):
+    """(cells where every pair is ordered so, cells where every pair has both values): a pair with a
+    row the table lacks (None) is left out; a cell a curve does not reach (NaN) is not counted."""
+    held = known = 0
+    for k in KEYS:
+        for j in range(4):
+            pair_values = [(values(a, k, j), values(b, k, j)) for a, b in pairs]
+            pair_values = [(x, y) for x, y in pair_values if x is not None and y is not None]
+            if not pair_values or any(np.isnan(x) or np.isnan(y) for x, y in pair_values):
+                continue
+            known += 1
+            held += all(x > y for x, y in pair_values)
+    return held, known
+
+
+def _verdict(held, known):
+    if not known:
+        return "not measured"
+    return "holds" if held == known else ("does not hold" if held == 0 else f"holds in {held} of {known}")
+
+
+def claims(got, paper, present):
+    """Per claim of the paper: in how many of Table 1's cells it holds in the paper's numbers and in
+    the measured means (every pair of a claim ordered so), and the verdict here."""
+
+    def ours(m, k, j):
+        return got[k][m][0][j] if m in present else None
+
+    def theirs(m, k, j):
+        return paper["rows"].get(m, {}).get(k, [None] * 4)[j]
+
+    lines = [
+        "A claim holds in a cell when each of its orderings holds there, among the rows the table holds"
+        " (measured: the means over seeds; the paper gives the mean of heads only as a figure).",
+        "",
+        "| claim | the paper's cells | measured cells | verdict here |",
+        "|---|---|---|---|",
+    ]
+    for claim, pairs in CLAIMS:
+        p_held, p_known = _holds(theirs, pairs)
+        m_held, m_known = _holds(ours, pairs)
+        paper_text = f"{p_held} of {p_known}" if p_known else "no numbers"
+        lines.append(f"| {claim} | {paper_text} | {m_held} of {m_known} | {_verdict(m_held, m_known)} |")
+    return lines
 
 
 def comparison(got, paper, present):
@@ -155,7 +235,7 @@ def comparison(got, paper, present):
     lines += [
         "",
         f"Same rank in {agree} of the {known} (row, threshold) cells at the smallest size that the paper's"
-        " file fills (data/paper/table1.json; its 'provenance' says which are copied).",
+        " file fills (data/paper/table1.json).",
     ]
     return lines
 
@@ -206,7 +286,7 @@ def paragraphs(got, paper, present, at, setting="synthetic"):
         if got[k0][m][2] > 1:
             text += f"; the largest spread over seeds {np.nanmax(spread):.3f}"
         row = paper["rows"].get(m)
-        known = [(k, j, row[k][j]) for k in KEYS for j in range(4) if row and row[k][j] is not None]
+        known = [(k, 0, row[k][0]) for k in KEYS if row and row[k][0] is not None]  # the smallest size
         if known:
             text += ". The paper: " + ", ".join(
                 f"{v:.2f} at {paper['sizes_kpts'][j] / 1e4:g} × 10⁴ ({LABELS[k]}; measured here "

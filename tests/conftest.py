@@ -1,3 +1,4 @@
+import json
 import os
 import shutil
 import subprocess
@@ -9,6 +10,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 SAMPLES = Path(os.environ.get("DGLMAPSPARSE_SAMPLES", ROOT.parent / "shared" / "data" / "kapture-samples"))
 IN_CI = os.environ.get("CI", "").lower() == "true"
+PAPER = Path(os.environ.get("DGLMAPSPARSE_PAPER", ROOT.parent / "shared" / "paper"))
 
 
 def _require(ok, what):
@@ -31,6 +33,14 @@ def virtual_gallery():
     path = SAMPLES / "virtual_gallery"
     _require((path / "mapping").is_dir(), f"kapture sample {path}")
     return path
+
+
+@pytest.fixture(scope="session")
+def paper_numbers():
+    """The paper's numbers as the shared folder holds them (../shared/paper/paper-numbers.json)."""
+    path = PAPER / "paper-numbers.json"
+    _require(path.is_file(), f"the paper's numbers {path}")
+    return json.loads(path.read_text())
 
 
 @pytest.fixture(scope="session")

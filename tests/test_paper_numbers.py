@@ -1,0 +1,96 @@
+"""The paper's numbers in data/paper/ equal the shared copy of the paper, cell by cell, and
+experiments/table1.py sets them beside a run's: the difference per cell and the paper's claims."""
+
+import json
+import sys
+
+import numpy as np
+import pytest
+from conftest import ROOT
+
+sys.path.insert(0, str(ROOT / "experiments"))
+import table1  # noqa: E402
+
+KEYS = ("0.25m_2deg", "0.5m_5deg", "5m_10deg")
+
+
+def test_table1_json_holds_every_cell_of_the_papers_table_1(paper_numbers):
+    ours, theirs = table1.read_paper(), paper_numbers["table1"]
+    assert ours["sizes_kpts"] == theirs["sizes_kpts"] and ours["full_map_kpts"] == theirs["full_map_kpts"]
+    assert tuple(ours["thresholds"]) == KEYS == tuple(theirs["thresholds"])
+    assert set(ours["rows"]) == set(theirs["rows"])
+    cells = 0
+    for row, by_threshold in theirs["rows"].items():
+        for k in KEYS:
+            assert len(ours["rows"][row][k]) == 4
+            for j, value in enumerate(by_threshold[k]):
+                assert ours["rows"][row][k][j] == value, (row, k, j)
+                cells += 1
+    assert cells == 96
+
+
+def test_graph_sizes_json_holds_the_appendix_table(paper_numbers):
+    ours = json.loads((ROOT / "data" / "paper" / "graph_sizes.json").read_text())
+    theirs = paper_numbers["graph_sizes"]
+    assert ours["columns"] == theirs["columns"] and ours["rows"] == theirs["rows"]
+    assert len(ours["rows"]) == 12  # the twelve test slices
+
+
+def records_from(values, full_kpts=2.8e6, sizes=(30000, 50000, 100000, 200000)):
+    """A results.json whose curves pass through ``values[method][threshold]`` at the paper's sizes of
+    a full map of ``full_kpts`` (two slices, equal queries, one seed)."""
+    recs = []
+    for s in ("slice1", "slice2"):
+        recs.append(dict(method="full", slice=s, seed=None, budget=0, n_kpts=full_kpts, n_points=1, n_queries=10,
+                         recall={k: 1.0 for k in KEYS}))  # fmt: skip
+        for method, by_threshold in values.items():
+            for j, kpts in enumerate(sizes):
+                recall = {k: by_threshold[k][j] for k in KEYS}
+                recs.append(dict(method=method, slice=s, seed=0, budget=j, n_kpts=kpts * full_kpts / 2.8e6,
+                                 n_points=j, n_queries=10, recall=recall))  # fmt: skip
+    return recs
+
+
+def section(lines, title):
+    start = lines.index(title) + 2
+    end = next((i for i in range(start, len(lines)) if lines[i].startswith("# ")), len(lines))
+    return [x for x in lines[start:end] if x.startswith("| ") and not x.startswith("| method") and "---" not in x]
+
+
+def test_table1_md_sets_the_paper_beside_the_measured_cell_by_cell_and_claim_by_claim(paper_numbers):
+    rows = paper_numbers["table1"]["rows"]
+    gat_mean = {k: [v - 0.01 for v in rows["gat-sum"][k]] for k in KEYS}
+    lines, at, _ = table1.markdown(records_from({**rows, "gat-mean": gat_mean}))
+    assert list(at) == [30000, 50000, 100000, 200000]
+    diffs = section(lines, "# Measured − the paper, per cell")
+    assert len(diffs) == 8 and all(c.strip() == "+0.000" for line in diffs for c in line.split("|")[2:-1])
+    verdicts = {
+        line.split(" | ")[0][2:]: line.split(" | ")[1:] for line in section(lines, "# The paper's claims, measured")
+    }
+    # the paper's own numbers: GATConv ties GraphConv at 2 x 10^5 (0.73), so 11 of 12 there
+    assert verdicts["GATConv > GraphConv"] == ["11 of 12", "11 of 12", "holds in 11 of 12 |"]
+    assert verdicts["ILP(map) > Random"] == ["12 of 12", "12 of 12", "holds |"]
+    assert verdicts["every GNN > ILP(map)"] == ["12 of 12", "12 of 12", "holds |"]
+    assert verdicts["sum of heads > mean of heads (appendix figure)"] == ["no numbers", "12 of 12", "holds |"]
+
+    # GraphConv measured above GATConv everywhere: that claim does not hold, the others still do
+    swapped = {**rows, "graphconv": {k: [v + 0.05 for v in rows["gat-sum"][k]] for k in KEYS}}
+    lines, _, _ = table1.markdown(records_from(swapped))
+    verdicts = {
+        line.split(" | ")[0][2:]: line.split(" | ")[-1] for line in section(lines, "# The paper's claims, measured")
+    }
+    assert verdicts["GATConv > GraphConv"] == "does not hold |"
+    assert verdicts["GATConv > SAGEConv"] == "holds |"
+    assert verdicts["sum of heads > mean of heads (appendix figure)"] == "not measured |"
+    diffs = section(lines, "# Measured − the paper, per cell")
+    graphconv = next(x for x in diffs if x.startswith("| GraphConv |"))
+    expected = [rows["gat-sum"][k][j] + 0.05 - rows["graphconv"][k][j] for k in KEYS for j in range(4)]
+    assert np.allclose([float(c) for c in graphconv.split("|")[2:-1]], expected, atol=5e-4)
+
+
+@pytest.mark.parametrize("row", ["gat-sum", "ilp-map", "random"])
+def test_the_paper_table_in_table1_md_has_no_missing_cell(row):
+    lines, _, _ = table1.markdown(records_from(table1.read_paper()["rows"]))
+    title = next(x for x in lines if x.startswith("# Table 1 of the paper"))
+    line = next(x for x in section(lines, title) if x.startswith(f"| {table1.ROWS[row]} |"))
+    assert "–" not in line and len(line.split("|")[2:-1]) == 12
