@@ -121,6 +121,45 @@ def test_near_ties_are_decided_in_exact_arithmetic():
     assert stats.rechecked.get("float64", 0) > 0
 
 
+def test_an_outlying_descriptor_does_not_send_its_pair_to_exact_arithmetic():
+    # one map descriptor of norm ~1e16 (a damaged file's values, say) widens the pair's float32 bound
+    # for every row; each float64 decision still uses its own entry's bound, so none needs Fractions
+    rng = np.random.default_rng(13)
+    q = rng.normal(size=(60, 32)).astype(np.float32)
+    m = np.concatenate([q[:40] + 0.1 * rng.normal(size=(40, 32)), rng.normal(size=(20, 32))]).astype(np.float32)
+    m[7] = -1e15 * np.sign(q.sum(axis=0))  # far below every row's best
+    x = (q, np.array([0, 60]), m, np.array([0, 60]), np.array([0]), np.array([0]))
+    stats = mnn.MatchStats()
+    got = localize.mutual_matches(*x, precision="float32", stats=stats)
+    assert np.array_equal(got, brute_force(*x)) and len(got) > 20
+    assert stats.rechecked.get("float64", 0) > 0 and stats.rechecked.get("exact", 0) == 0
+
+
+def test_a_tie_float64_cannot_tell_is_decided_by_fractions():
+    # 1 against 1 + 2^-80: equal in float32 and in float64, not exactly
+    q = np.array([[1.0, 2.0**-40, 0.0, 0.0]], dtype=np.float32)
+    m = np.array([[1.0, 0.0, 0.0, 0.0], [1.0, 2.0**-40, 0.0, 0.0]], dtype=np.float32)
+    x = (q, np.array([0, 1]), m, np.array([0, 2]), np.array([0]), np.array([0]))
+    stats = mnn.MatchStats()
+    got = localize.mutual_matches(*x, precision="float32", stats=stats)
+    assert got.tolist() == [[0, 0, 1]] == brute_force(*x, exact=True).tolist()
+    assert stats.rechecked.get("exact", 0) > 0
+
+
+def test_exact_ties_of_integer_descriptors_need_no_fractions():
+    # byte-valued descriptors (as a uint8 feature file read as float): thousands of exact ties,
+    # whose float64 dot products are exact, so they are compared as they are
+    rng = np.random.default_rng(11)
+    q = rng.integers(0, 4, size=(300, 128)).astype(np.float32)
+    m = np.concatenate([q[:200], rng.integers(0, 4, size=(100, 128))]).astype(np.float32)
+    m[:200] = m[rng.integers(0, 200, size=200)]  # repeated rows: ties within rows and columns
+    x = (q, np.array([0, 300]), m, np.array([0, 300]), np.array([0]), np.array([0]))
+    stats = mnn.MatchStats()
+    got = localize.mutual_matches(*x, precision="float32", stats=stats)
+    assert np.array_equal(got, brute_force(*x)) and len(got) > 50  # float64 is exact on these
+    assert stats.rechecked.get("float64", 0) > 0 and stats.rechecked.get("exact", 0) == 0
+
+
 def test_empty_and_single_keypoint_images_and_a_pair_larger_than_a_batch():
     rng = np.random.default_rng(7)
     x = problem(rng, [0, 1, 5, 300, 40], [1, 0, 250, 17, 3], dim=32, pairs_per_query=4)
@@ -129,6 +168,8 @@ def test_empty_and_single_keypoint_images_and_a_pair_larger_than_a_batch():
         stats = mnn.MatchStats()
         got = localize.mutual_matches(*x, precision="float32", block=block, stats=stats)
         assert np.array_equal(got, expected), block
+        for precision in ("bfloat16", "float16"):
+            assert np.array_equal(localize.mutual_matches(*x, precision=precision, block=block), expected)
     assert np.array_equal(expected, brute_force(*x))
 
 

@@ -12,7 +12,8 @@ a sorted search of the column maxima finds those few (i, j), and their values ar
 that is both maxima, alone in its row and column, with both second bests more than 2E below, is
 mutual in exact arithmetic; a row with no such (i, j) is not. Every other row is decided from its
 near entries (within 2E of the maxima, read from the buffer) in float64 (products of float32
-values are exact there), and exactly (``fractions.Fraction``) where even float64 cannot tell,
+values are exact there; each entry's own bound), and exactly where even float64 cannot tell (its
+sums are exact for integer-valued or repeated descriptors; ``fractions.Fraction`` otherwise),
 exact ties going to the lowest index. The result is the exact mutual nearest neighbours, whatever
 the machine's summation order; float32 products in another order (another batch shape, another
 BLAS kernel) can differ from it only where their own rounding decided a near tie.
@@ -114,7 +115,7 @@ def _column_second(blk, groups, pr, r, c):
     return np.maximum(others, inside.max(1))
 
 
-def _decide_rows(d, blk, rows, q_lo, m_lo, rv, cm, e2, e64, stats):
+def _decide_rows(d, blk, rows, q_lo, m_lo, rv, cm, e2, stats):
     """Exact decisions for ``rows`` of a pair's block (query rows q_lo + i, map rows m_lo + j) from
     their near entries: (rows, columns) of the mutual pairs among them."""
     stats.rechecked["float64"] = stats.rechecked.get("float64", 0) + len(rows)
@@ -122,17 +123,17 @@ def _decide_rows(d, blk, rows, q_lo, m_lo, rv, cm, e2, e64, stats):
     sub = blk.rows(rows).cpu().numpy()
     k, j = np.nonzero(sub >= (rv[rows] - e2)[:, None])  # the row's exact best is among these
     i = rows[k]
-    pick = exact_best(d, k, q_lo + i, m_lo + j, d.dots64(q_lo + i, m_lo + j), e64, len(rows), j)
+    pick = exact_best(d, k, q_lo + i, m_lo + j, len(rows), j)
     best_j = j[pick]
     cols, inverse = np.unique(best_j, return_inverse=True)
     ci, cc = np.nonzero(blk.cols(cols) >= (cm[cols] - e2)[None, :])  # and the column's among these
-    cpick = exact_best(d, cc, q_lo + ci, m_lo + cols[cc], d.dots64(q_lo + ci, m_lo + cols[cc]), e64, len(cols), ci)
+    cpick = exact_best(d, cc, q_lo + ci, m_lo + cols[cc], len(cols), ci)
     mutual = ci[cpick][inverse] == rows
     stats.recheck_seconds += time.perf_counter() - t
     return rows[mutual], best_j[mutual]
 
 
-def _match_by_index(d, blk, rv, groups, cm, q_lo, m_lo, e2, e64, stats):
+def _match_by_index(d, blk, rv, groups, cm, q_lo, m_lo, e2, stats):
     """_match_batch for a pair whose column maxima crowd together: each row's argmax (torch's
     index-returning reduction, one more pass) is its one candidate; a row whose argmax is certain
     and far below its column's maximum is not mutual."""
@@ -149,7 +150,7 @@ def _match_by_index(d, blk, rv, groups, cm, q_lo, m_lo, e2, e64, stats):
     rows, cols = cand[sure], c[cand][sure]
     unsure = np.union1d(cand[~sure], np.flatnonzero(~near & ~row_sure))
     if len(unsure):
-        more = _decide_rows(d, blk, unsure, q_lo, m_lo, rv, cm, e2, e64, stats)
+        more = _decide_rows(d, blk, unsure, q_lo, m_lo, rv, cm, e2, stats)
         rows, cols = np.concatenate([rows, more[0]]), np.concatenate([cols, more[1]])
     return rows, cols
 
@@ -215,7 +216,6 @@ def _match_batch(d, q_lo, q_hi, m_lo, m_hi, norms, precision, buf, stats):
     # float32 rounding of the comparisons (half an ulp of the largest possible |entry|, each)
     largest = norms[:, 0] * sq * norms[:, 1] * sm
     e2 = 2 * (rel * largest + tiny) + largest * 2.0**-20
-    e64 = error_bound("float64", q.shape[1])[0] * norms[:, 0] * norms[:, 1]
     nq, nm = q_hi - q_lo, m_hi - m_lo
     pr = np.repeat(np.arange(b), n)  # each flat row's pair
     e2r = e2[pr]
@@ -257,7 +257,7 @@ def _match_batch(d, q_lo, q_hi, m_lo, m_hi, norms, precision, buf, stats):
         rv_k, cm_k, args = (
             rv[k * n : k * n + n_k],
             cm[k, :w_k],
-            (int(q_lo[k]), int(m_lo[k]), float(e2[k]), float(e64[k])),
+            (int(q_lo[k]), int(m_lo[k]), float(e2[k])),
         )
         if k in crowded:
             i, j = _match_by_index(d, pair, rv_k, groups[k, :, :w_k], cm_k, *args, stats)
@@ -350,6 +350,8 @@ def mutual_matches(q_desc, q_start, m_desc, m_start, pair_q, pair_m, precision="
     stats.precision = chosen
     out += [run(k, chosen, stats) for k in batches]
     stats.pairs += len(todo)
+    if d.cache:
+        stats.rechecked["exact"] = stats.rechecked.get("exact", 0) + len(d.cache)  # Fraction sums
     stats.seconds += time.perf_counter() - t0
     if not out:
         return np.zeros((0, 3), dtype=np.int64)

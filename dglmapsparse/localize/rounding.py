@@ -4,7 +4,8 @@ rounding-error bounds (Higham's gamma_n for a dot product of n terms in any summ
 reduced types also the inputs' and the output's rounding, and float16's subnormals), which of them
 this machine may run quicker (CPU flags of AMX / AVX-512 BF16 / FP16 units, or a GPU), the
 descriptors as each precision sees them, and the exact argmax of a few entries (float64 products
-of float32 values, ``fractions.Fraction`` where float64 cannot tell; exact ties to the lowest index).
+of float32 values with each entry's own bound; the float64 values themselves where their sums are
+exact; ``fractions.Fraction`` where neither can tell; exact ties to the lowest index).
 
 May import: nothing of the package.
 """
@@ -90,9 +91,11 @@ class Descriptors:
         return self.q[precision], self.m[precision], self.scale[precision]
 
     def dots64(self, q_rows, m_rows):
-        """Float64 dot products of query rows and map rows, pairwise (exact products, float64 sums)."""
+        """Float64 dot products of query rows and map rows, pairwise (exact products, float64 sums),
+        and their error bounds (gamma_n of float64 times the sums of the products' magnitudes)."""
         q, m = self.host["q"][q_rows].astype(np.float64), self.host["m"][m_rows].astype(np.float64)
-        return np.einsum("ij,ij->i", q, m)
+        size = np.einsum("ij,ij->i", np.abs(q), np.abs(m))
+        return np.einsum("ij,ij->i", q, m), gamma(q.shape[1], UNIT_ROUNDOFF["float64"]) * size * SLACK
 
     def exact(self, q_row, m_row):
         """The exact dot product (a Fraction); equal descriptors are computed once."""
@@ -103,20 +106,55 @@ class Descriptors:
             self.cache[key] = sum((Fraction(x) * Fraction(y) for x, y in pairs), Fraction(0))
         return self.cache[key]
 
+    def exact64(self, q_rows, m_rows):
+        """Whether ``dots64`` of each (query row, map row) is exact: every product is a multiple of
+        2^L (L: the lowest set bit of the pair's products) and their absolute sum is below 2^(L+52),
+        so that every partial sum, in any order, is representable (integer-valued descriptors,
+        repeated values: the exact ties that would otherwise need Fractions)."""
+        q, m = self.host["q"][q_rows], self.host["m"][m_rows]
+        low = (lowest_bit(q) + lowest_bit(m)).min(axis=1)
+        size = np.abs(q.astype(np.float64) * m.astype(np.float64)).sum(axis=1)
+        return (size == 0) | (size < np.ldexp(1.0, np.minimum(low, 1000) + 52))
 
-def exact_best(d, owners, q_rows, m_rows, values, bound, n_owners, lowest):
-    """For each owner, the entry of the exact maximum among its entries (float64 ``values``, each
-    within ``bound`` of exact; exact ties: lowest ``lowest``); every owner has entries."""
-    best = np.full(n_owners, -np.inf)
-    np.maximum.at(best, owners, values)
-    near = values >= best[owners] - 2 * bound * SLACK
+
+def lowest_bit(x):
+    """The exponent of each float32's lowest set bit (x = odd integer × 2^e); large for zeros."""
+    bits = np.ascontiguousarray(x, dtype=np.float32).view(np.int32) & 0x7FFFFFFF
+    exponent, mantissa = bits >> 23, bits & 0x7FFFFF
+    full = np.where(exponent > 0, mantissa | 0x800000, mantissa)
+    trailing = np.log2((full & -full).clip(min=1)).astype(np.int64)  # a power of two: exact
+    return np.where(full == 0, 1 << 20, np.maximum(exponent, 1).astype(np.int64) - 150 + trailing)
+
+
+def exact_best(d, owners, q_rows, m_rows, n_owners, lowest):
+    """For each owner, the entry (q_rows[k], m_rows[k]) of the exact maximum among its entries
+    (exact ties: lowest ``lowest``); every owner has entries. From their float64 values and each
+    one's own error bound (an outlying descriptor elsewhere does not widen it); where those cannot
+    tell: the values themselves where they are exact (``Descriptors.exact64``), else Fractions."""
+    values, bound = d.dots64(q_rows, m_rows)
+    floor = np.full(n_owners, -np.inf)  # the exact maximum is at least this
+    np.maximum.at(floor, owners, values - bound)
+    near = values + bound >= floor[owners]
     count = np.bincount(owners[near], minlength=n_owners)
     pick = np.full(n_owners, -1, dtype=np.int64)
     single = np.flatnonzero(near & (count[owners] == 1))
     pick[owners[single]] = single
-    for o in np.flatnonzero(count > 1):  # float64 cannot tell: exact arithmetic
-        entries = np.flatnonzero(near & (owners == o))
+    tied = np.flatnonzero(near & (count[owners] > 1))
+    if not len(tied):
+        return pick
+    exact = d.exact64(q_rows[tied], m_rows[tied])
+    all_exact = np.ones(n_owners, dtype=bool)
+    np.logical_and.at(all_exact, owners[tied], exact)
+    known = tied[all_exact[owners[tied]]]  # exact values: the largest, then the lowest index
+    order = known[np.lexsort((lowest[known], -values[known], owners[known]))]
+    first = order[np.r_[True, owners[order][1:] != owners[order][:-1]]] if len(order) else order
+    pick[owners[first]] = first
+    rest = tied[~all_exact[owners[tied]]]
+    rest = rest[np.argsort(owners[rest], kind="stable")]
+    cuts = np.flatnonzero(np.r_[True, owners[rest][1:] != owners[rest][:-1], True]) if len(rest) else [0]
+    for a, b in zip(cuts[:-1], cuts[1:]):  # float64 cannot tell: exact arithmetic
+        entries = rest[a:b]
         exact = [d.exact(q_rows[k], m_rows[k]) for k in entries]
         top = max(exact)
-        pick[o] = min((lowest[k], k) for k, e in zip(entries, exact) if e == top)[1]
+        pick[owners[entries[0]]] = min((lowest[k], k) for k, e in zip(entries, exact) if e == top)[1]
     return pick
