@@ -77,7 +77,9 @@ def test_training_killed_mid_epoch_resumes_to_the_same_weights(sig, trainable, s
         seen.append(line)
         if line.startswith("epoch 1/3:"):
             break
-    time.sleep(0.5)  # inside the second epoch's steps
+    # the line follows epoch 0's checkpoint; the second epoch's steps take about 0.3 s on an idle
+    # machine here, so the signal goes at once (a 0.5 s wait let the run finish)
+    time.sleep(0.02)
     proc.send_signal(sig)
     rest, err = proc.communicate(timeout=300)
     seen.append(rest)
