@@ -92,10 +92,9 @@ class Descriptors:
 
     def dots64(self, q_rows, m_rows):
         """Float64 dot products of query rows and map rows, pairwise (exact products, float64 sums),
-        and their error bounds (gamma_n of float64 times the sums of the products' magnitudes)."""
+        and the sums of the products' magnitudes (what their error bounds scale with)."""
         q, m = self.host["q"][q_rows].astype(np.float64), self.host["m"][m_rows].astype(np.float64)
-        size = np.einsum("ij,ij->i", np.abs(q), np.abs(m))
-        return np.einsum("ij,ij->i", q, m), gamma(q.shape[1], UNIT_ROUNDOFF["float64"]) * size * SLACK
+        return np.einsum("ij,ij->i", q, m), np.einsum("ij,ij->i", np.abs(q), np.abs(m))
 
     def exact(self, q_row, m_row):
         """The exact dot product (a Fraction); equal descriptors are computed once."""
@@ -106,14 +105,13 @@ class Descriptors:
             self.cache[key] = sum((Fraction(x) * Fraction(y) for x, y in pairs), Fraction(0))
         return self.cache[key]
 
-    def exact64(self, q_rows, m_rows):
+    def exact64(self, q_rows, m_rows, size):
         """Whether ``dots64`` of each (query row, map row) is exact: every product is a multiple of
         2^L (L: the lowest set bit of the pair's products) and their absolute sum is below 2^(L+52),
         so that every partial sum, in any order, is representable (integer-valued descriptors,
-        repeated values: the exact ties that would otherwise need Fractions)."""
-        q, m = self.host["q"][q_rows], self.host["m"][m_rows]
-        low = (lowest_bit(q) + lowest_bit(m)).min(axis=1)
-        size = np.abs(q.astype(np.float64) * m.astype(np.float64)).sum(axis=1)
+        repeated values: the exact ties that would otherwise need Fractions). ``size``: dots64's
+        sums of magnitudes (their own rounding is within the margin of 2^52 against 2^53)."""
+        low = (lowest_bit(self.host["q"][q_rows]) + lowest_bit(self.host["m"][m_rows])).min(axis=1)
         return (size == 0) | (size < np.ldexp(1.0, np.minimum(low, 1000) + 52))
 
 
@@ -131,7 +129,8 @@ def exact_best(d, owners, q_rows, m_rows, n_owners, lowest):
     (exact ties: lowest ``lowest``); every owner has entries. From their float64 values and each
     one's own error bound (an outlying descriptor elsewhere does not widen it); where those cannot
     tell: the values themselves where they are exact (``Descriptors.exact64``), else Fractions."""
-    values, bound = d.dots64(q_rows, m_rows)
+    values, size = d.dots64(q_rows, m_rows)
+    bound = gamma(d.host["q"].shape[1], UNIT_ROUNDOFF["float64"]) * size * SLACK
     floor = np.full(n_owners, -np.inf)  # the exact maximum is at least this
     np.maximum.at(floor, owners, values - bound)
     near = values + bound >= floor[owners]
@@ -142,7 +141,7 @@ def exact_best(d, owners, q_rows, m_rows, n_owners, lowest):
     tied = np.flatnonzero(near & (count[owners] > 1))
     if not len(tied):
         return pick
-    exact = d.exact64(q_rows[tied], m_rows[tied])
+    exact = d.exact64(q_rows[tied], m_rows[tied], size[tied])
     all_exact = np.ones(n_owners, dtype=bool)
     np.logical_and.at(all_exact, owners[tied], exact)
     known = tied[all_exact[owners[tied]]]  # exact values: the largest, then the lowest index
