@@ -5,7 +5,8 @@
 
 Expected under ``data/cmu/`` (docs/cmu.md), per slice::
 
-    sliceN/mapping/   kapture (kapture_download_dataset.py: Extended-CMU-Seasons_sliceN_mapping)
+    sliceN/mapping/   kapture (kapture_import_Extended_CMU_Seasons.py from the release, or
+                      kapture_download_dataset.py: Extended-CMU-Seasons_sliceN_mapping)
     sliceN/query/     kapture (Extended-CMU-Seasons_sliceN_query), with ground-truth poses
                       in sensors/trajectories.txt
     each holding reconstruction/keypoints/<LF>/, reconstruction/descriptors/<LF>/ (local features,
@@ -20,9 +21,11 @@ retrieval pairs from GF); each query image is paired with its GF top-5 map image
 benchmark writes, so the study runs on it unchanged: camera c0 trains, camera 1 of slice 3
 validates, camera 1 of the other slices is tested.
 
-``synthetic`` writes a synthetic slice in exactly that layout (CMU image names, dated sessions,
-c0/c1 cameras, the reference session in mapping/, the other eleven in query/), so the real-data
-path runs end to end without the real images.
+``synthetic`` writes a synthetic slice as the dataset's release (text files: intrinsics.txt with
+distorted OPENCV cameras, the database list with poses, the test-image list, camera-poses/ for
+half of the queries; CMU image names, dated sessions) and imports it with kapture's
+``kapture_import_Extended_CMU_Seasons.py``, then adds features as a user's extractors write
+them, so the real-data path runs end to end, from what the importer writes, without the images.
 
 May import: dglmapsparse.
 """
@@ -41,8 +44,8 @@ import numpy as np
 from kapture.io.features import get_features_fullpath
 
 from dglmapsparse import pairs, synth, triangulate
-from dglmapsparse.io_utils import InputError, atomic_dir
-from dglmapsparse.kapture_io import FEATURE_KINDS, feature_subset, read_kapture, read_structure, write_image_subset
+from dglmapsparse.io_utils import InputError, atomic_dir, run_tool, script_path
+from dglmapsparse.kapture_io import FEATURE_KINDS, read_kapture, read_structure, write_image_subset
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT / "data" / "cmu"
@@ -59,10 +62,14 @@ class CMUConfig:
 
 
 HOW_TO = """How to get there (docs/cmu.md):
-  kapture_download_dataset.py update
-  kapture_download_dataset.py install Extended-CMU-Seasons_{s}_mapping Extended-CMU-Seasons_{s}_query
-  then move or symlink the two kaptures it unpacks (mapping/ and query/ of {s}) to {data}/{s}/mapping and
-  {data}/{s}/query; query/sensors/trajectories.txt must hold the query sessions' ground-truth poses
+  from the dataset's release (intrinsics.txt, {s}/ground-truth-database-images-{s}.txt,
+  {s}/test-images-{s}.txt, {s}/camera-poses/), with kapture's importer:
+    kapture_import_Extended_CMU_Seasons.py -i Extended-CMU-Seasons -o {data} --slice-range {n}
+  or kapture's dataset index:
+    kapture_download_dataset.py update
+    kapture_download_dataset.py install Extended-CMU-Seasons_{s}_mapping Extended-CMU-Seasons_{s}_query
+    then move or symlink the two kaptures it unpacks to {data}/{s}/mapping and {data}/{s}/query
+  query/sensors/trajectories.txt must hold the query images' ground-truth poses (where the release has them)
   local features in each kapture, e.g. naver/r2d2:
     python extract_kapture.py --model models/r2d2_WASF_N8_big.pt --kapture-root {data}/{s}/mapping
     (and --kapture-root {data}/{s}/query) -> reconstruction/{{keypoints,descriptors}}/r2d2_WASF_N8_big/
@@ -105,7 +112,7 @@ def check(data, slices, conf):
         for name, p in bad.items():
             lines += [f"  {x}" for x in p]
         name = next(iter(bad))
-        lines.append(HOW_TO.format(s=name, data=data, gf=conf.global_features))
+        lines.append(HOW_TO.format(s=name, n=name.removeprefix("slice"), data=data, gf=conf.global_features))
         raise InputError(data, "\n".join(lines))
 
 
@@ -173,54 +180,149 @@ def prepare_slice(data, name, out_slice, conf, stage, timings):
 
 
 # ---------------------------------------------------------------------------------------------
-# a synthetic slice in the CMU layout
+# a synthetic slice as the dataset's release, imported by kapture's importer
+
+# The release's camera model with a barrel distortion (OpenCV's k1 k2 p1 p2), made up but of the
+# kind the dataset's intrinsics.txt gives, so that every stage has to honour the distortion.
+DISTORTION = (-0.12, 0.03, 2e-4, -1e-4)
+
+
+def _distorted(keypoints, pinhole, opencv):
+    """Keypoints of an undistorted pinhole image as the distorted camera sees them (pycolmap)."""
+    xy = opencv.img_from_cam(pinhole.cam_from_img(keypoints[:, :2].astype(np.float64)))
+    return np.c_[xy, keypoints[:, 2:]].astype(keypoints.dtype)
+
+
+def write_release(root, name, frames, sensors, posed_share=0.5, seed=0):
+    """``root``/intrinsics.txt and ``root``/<name>/{ground-truth-database-images-<name>.txt,
+    test-images-<name>.txt, camera-poses/<name>_poses_session_NN.txt} in the release's text
+    layout. ``frames``: (session, image name, pose) rows; session 0 is the database, the others
+    the queries, of which a random ``posed_share`` (per session) get their pose published."""
+    root = Path(root)
+    lines = ["# Camera ID, Distortion model, image width, image height, fx, fy, cx, cy, k1, k2, p1, p2"]
+    lines += [f"{cid} OPENCV " + " ".join(f"{v:.9g}" for v in params) for cid, params in sensors.items()]
+    (root / name / "camera-poses").mkdir(parents=True)
+    (root / "intrinsics.txt").write_text("\n".join(lines) + "\n")
+
+    def line(image, pose):  # name qw qx qy qz cx cy cz: R world-to-camera, C the camera centre
+        return image + " " + " ".join(f"{v:.9g}" for v in np.r_[pose.r_raw, pose.inverse().t_raw])
+
+    rng = np.random.default_rng([seed, 7])
+    database = [line(image, pose) for session, image, pose in frames if session == 0]
+    (root / name / f"ground-truth-database-images-{name}.txt").write_text("\n".join(database) + "\n")
+    queries = sorted({session for session, _, _ in frames} - {0})
+    (root / name / f"test-images-{name}.txt").write_text(
+        "\n".join(image for session, image, _ in frames if session != 0) + "\n"
+    )
+    for session in queries:
+        rows = [(image, pose) for s, image, pose in frames if s == session]
+        posed = rng.random(len(rows)) < posed_share
+        text = "\n".join(line(image, pose) for (image, pose), p in zip(rows, posed) if p) + "\n"
+        (root / name / "camera-poses" / f"{name}_poses_session_{session:02d}.txt").write_text(text)
+
+
+def add_features(kapture_root, features, conf):
+    """Features beside an imported kapture, as a user's extractors write them (r2d2's
+    extract_kapture.py, a global-feature extractor): each type's config file and one file per
+    image, with kapture's writers. ``features(image name)``: {kind: array}."""
+    from kapture.io.csv import get_feature_csv_fullpath
+    from kapture.io.features import (
+        image_descriptors_to_file,
+        image_global_features_to_file,
+        image_keypoints_to_file,
+    )
+
+    kd = kcsv.kapture_from_dir(str(kapture_root))
+    names = sorted(n for _, _, n in kapture.flatten(kd.records_camera))
+    dims = {attr: array.shape[-1] for attr, array in features(names[0]).items()}
+    lf, gf = conf.local_features, conf.global_features
+    configs = {
+        kapture.Keypoints: (lf, kapture.Keypoints("r2d2", np.float32, dims["keypoints"], names),
+                            image_keypoints_to_file, kcsv.keypoints_to_file),
+        kapture.Descriptors: (lf, kapture.Descriptors("r2d2", np.float32, dims["descriptors"], lf, "L2", names),
+                              image_descriptors_to_file, kcsv.descriptors_to_file),
+        kapture.GlobalFeatures: (gf, kapture.GlobalFeatures("AP-GeM", np.float32, dims["global_features"], "L2",
+                                                            names), image_global_features_to_file,
+                                 kcsv.global_features_to_file),
+    }  # fmt: skip
+    for image in names:
+        feats = features(image)
+        for kind, (ftype, _, write_image, _) in configs.items():
+            dst = Path(get_features_fullpath(kind, ftype, str(kapture_root), image))
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            write_image(str(dst), feats[FEATURE_KINDS[kind]].astype(np.float32))
+    for kind, (ftype, config, _, write_config) in configs.items():
+        write_config(get_feature_csv_fullpath(kind, ftype, str(kapture_root)), config)
+
+
+def _read_features(root, kd, image):
+    """{kind: array} of one image of a synthetic kapture, with kapture's readers."""
+    from kapture.io.features import (
+        image_descriptors_from_file,
+        image_global_features_from_file,
+        image_keypoints_from_file,
+    )
+
+    read = {kapture.Keypoints: image_keypoints_from_file, kapture.Descriptors: image_descriptors_from_file,
+            kapture.GlobalFeatures: image_global_features_from_file}  # fmt: skip
+    out = {}
+    for kind, attr in FEATURE_KINDS.items():
+        ftype, config = next(iter(getattr(kd, attr).items()))
+        path = get_features_fullpath(kind, ftype, str(root), image)
+        out[attr] = read[kind](path, config.dtype, config.dsize)
+    return out
 
 
 def synthetic(out, name="slice4", preset="tiny", seed=0, conf=None):
-    """Write one synthetic slice as ``out/<name>/{mapping,query}`` in the Extended CMU layout:
-    image names ``img_<frame>_<camera>_<µs>us.jpg``, session k captured 30 k days after
-    2010-09-01, cameras c0/c1, session 0 in mapping/ and the others in query/ (as CMU's
-    reference traversal and its other conditions), features under the configured type names."""
+    """One synthetic slice as a user gets it: written as the Extended CMU Seasons release
+    (``out/<name>/release/``: intrinsics.txt with an OPENCV camera, the database list with its
+    poses, the query list, camera-poses/ for half of the queries; image names
+    ``img_<frame>_<camera>_<µs>us.jpg``, session k captured 30 k days after 2010-09-01), imported
+    by kapture's ``kapture_import_Extended_CMU_Seasons.py`` into ``out/<name>/{mapping,query}``,
+    then given its features under the configured type names (keypoints distorted by the lens)."""
+    import pycolmap
+
     conf = conf or CMUConfig()
     out = Path(out)
+    number = int(name.removeprefix("slice"))
     cams = dict(cam0=conf.cameras[0], cam1=conf.cameras[1])
-    types = {kapture.Keypoints: conf.local_features, kapture.Descriptors: conf.local_features,
-             kapture.GlobalFeatures: conf.global_features}  # fmt: skip
     start = datetime.datetime(2010, 9, 1, 15, tzinfo=datetime.timezone.utc)
     with atomic_dir(out / name) as tmp:
         synth.main(preset, seed, tmp / "_synth")
         src = tmp / "_synth" / "slice0"
-        parts = {"mapping": [], "query": []}
+        frames, sources, sensors, lenses = [], {}, {}, {}
         for root in (src / "map", src / "query"):
             kd = read_kapture(root, skip=(kapture.Observations, kapture.Matches, kapture.Points3d))
+            for sid, sensor in kd.sensors.items():
+                w, h, fx, fy, cx, cy = sensor.camera_params
+                sensors[cams[sid]] = [int(w), int(h), fx, fy, cx, cy, *DISTORTION]
+                lenses[sid] = (pycolmap.Camera(model="PINHOLE", width=int(w), height=int(h), params=[fx, fy, cx, cy]),
+                               pycolmap.Camera(model="OPENCV", width=int(w), height=int(h),
+                                               params=sensors[cams[sid]][2:]))  # fmt: skip
             for ts, sid, image in kapture.flatten(kd.records_camera):
                 session, frame = divmod(int(ts), 1_000_000)
                 us = int((start + datetime.timedelta(days=30 * session, seconds=0.1 * frame)).timestamp() * 1e6)
                 new = f"img_{frame:05d}_{cams[sid]}_{us}us.jpg"
-                parts["mapping" if session == 0 else "query"].append((kd, root, ts, sid, image, us, new))
-        for part, rows in parts.items():
-            kd0, names = rows[0][0], [r[6] for r in rows]
-            sensors = kapture.Sensors()
-            for sid, sensor in kd0.sensors.items():
-                sensors[cams[sid]] = sensor
-            records, poses = kapture.RecordsCamera(), kapture.Trajectories()
-            for kd, _, ts, sid, _, us, new in rows:
-                records[us, cams[sid]] = new
-                poses[us, cams[sid]] = kd.trajectories[ts, sid]
-            feats = {attr: {types[kind]: feature_subset(next(iter(getattr(kd0, attr).values())), names,
-                                                        conf.local_features)}
-                     for kind, attr in FEATURE_KINDS.items()}  # fmt: skip
-            kcsv.kapture_to_dir(str(tmp / part), kapture.Kapture(sensors=sensors, records_camera=records,
-                                                                 trajectories=poses, **feats))  # fmt: skip
+                frames.append((session, new, kd.trajectories[ts, sid]))
+                sources[new] = (root, kd, image, sid)
+
+        def features(new):  # as an extractor would find them on the distorted image
+            root, kd, image, sid = sources[new]
+            feats = _read_features(root, kd, image)
+            feats["keypoints"] = _distorted(feats["keypoints"], *lenses[sid])
+            return feats
+
+        write_release(tmp / "release", name, frames, sensors, seed=seed)
+        importer = script_path("kapture_import_Extended_CMU_Seasons.py")
+        run_tool([sys.executable, importer, "-v", "info", "-i", tmp / "release", "-o", tmp / "imported",
+                  "--slice-range", number], tmp / "import.log")  # fmt: skip
+        for part in ("mapping", "query"):
+            (tmp / "imported" / name / part).rename(tmp / part)
+            add_features(tmp / part, features, conf)
             (tmp / part / "sensors" / "records_data").mkdir(parents=True, exist_ok=True)
-            for kd, root, _, _, image, _, new in rows:
-                for kind, attr in FEATURE_KINDS.items():
-                    old = next(iter(getattr(kd, attr)))
-                    dst = Path(get_features_fullpath(kind, types[kind], str(tmp / part), new))
-                    dst.parent.mkdir(parents=True, exist_ok=True)
-                    shutil.copyfile(get_features_fullpath(kind, old, str(root), image), dst)
+        shutil.rmtree(tmp / "imported")
         shutil.rmtree(tmp / "_synth")
-    print(f"{out / name}: a synthetic slice ({preset}, seed {seed}) in the Extended CMU Seasons layout")
+    print(f"{out / name}: a synthetic slice ({preset}, seed {seed}) from the Extended CMU Seasons release layout")
     return out / name
 
 

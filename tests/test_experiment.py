@@ -4,7 +4,9 @@ import json
 import subprocess
 import sys
 import time
+from pathlib import Path
 
+import numpy as np
 from conftest import ROOT, snapshot
 
 RECALL_KEYS = {"0.25m_2deg", "0.5m_5deg", "5m_10deg"}
@@ -140,6 +142,7 @@ def test_cmu_slice_without_data_fails_fast_with_instructions(tmp_path):
     err = result.stderr
     assert f"{tmp_path / 'data' / 'slice4'}: no such folder" in err and "slice3: no such folder" in err
     assert "kapture_download_dataset.py install Extended-CMU-Seasons_slice3_mapping" in err
+    assert "kapture_import_Extended_CMU_Seasons.py -i Extended-CMU-Seasons -o" in err and "--slice-range 3" in err
     assert "extract_kapture.py" in err and "global_features/AP-GeM-LM18" in err
     # a slice whose query kapture lacks its ground-truth poses and global features
     (tmp_path / "data" / "slice4").mkdir(parents=True)
@@ -152,15 +155,29 @@ def test_cmu_slice_without_data_fails_fast_with_instructions(tmp_path):
     assert "slice4/query/reconstruction/keypoints/r2d2_WASF_N8_big: missing" in result.stderr
 
 
-def test_cmu_layout_with_a_synthetic_slice_runs_to_a_report(tmp_path, colmap):
-    """The real-data path (session split, COLMAP triangulation, retrieval pairs, study) on a
-    synthetic slice written in the documented Extended CMU Seasons layout."""
+def test_cmu_release_imported_by_kaptures_importer_runs_to_a_report(tmp_path, colmap):
+    """The real-data path (session split, COLMAP triangulation, retrieval pairs, study) on exactly
+    what kapture's kapture_import_Extended_CMU_Seasons.py writes from a synthetic slice in the
+    release's text layout (an OPENCV camera with distortion, half of the queries unposed), plus
+    the features a user's extractors add."""
     data = tmp_path / "data"
     made = subprocess.run([sys.executable, str(ROOT / "experiments" / "cmu.py"), "synthetic", "--out", str(data)],
                           capture_output=True, text=True, timeout=600)  # fmt: skip
     assert made.returncode == 0, made.stderr[-3000:]
+    release = data / "slice4" / "release"
+    assert (
+        (release / "intrinsics.txt").read_text().splitlines()[1].startswith("c0 OPENCV 640 480 500 500 320 240 -0.12")
+    )
+    assert (release / "slice4" / "ground-truth-database-images-slice4.txt").is_file()
+    assert len(list((release / "slice4" / "camera-poses").glob("*.txt"))) == 11
     names = (data / "slice4" / "query" / "sensors" / "records_camera.txt").read_text()
     assert "img_00000_c1_" in names and "us.jpg" in names
+    sensors = (data / "slice4" / "mapping" / "sensors" / "sensors.txt").read_text()
+    assert "c1, , camera, OPENCV, 640, 480, 500, 500, 320, 240, -0.12, 0.03" in sensors  # the importer's
+    posed = (data / "slice4" / "query" / "sensors" / "trajectories.txt").read_text()
+    n_posed = sum(1 for line in posed.splitlines() if line and not line.startswith("#"))
+    n_queries = sum(1 for line in names.splitlines() if line and not line.startswith("#"))
+    assert 0.3 * n_queries < n_posed < 0.7 * n_queries  # the release publishes about half of the query poses
     before = snapshot(data)
     out = tmp_path / "run"
     result = run_cmd(out, "slice4", "--quick", "--data", data, "--methods", "random,ilp-map,gat-sum")
@@ -172,6 +189,13 @@ def test_cmu_layout_with_a_synthetic_slice_runs_to_a_report(tmp_path, colmap):
     check_outputs(out, ["slice4"], methods=("random", "ilp-map", "gat-sum"))
     report = (out / "report.md").read_text()
     assert report.startswith("# dglmapsparse: Extended CMU Seasons slice4") and "camera c1 queries" in report
+    full = [r for r in json.loads((out / "results.json").read_text()) if r["method"] == "full"]
+    assert full[0]["n_queries"] < n_posed  # only posed query sessions are evaluated
+    assert full[0]["recall"]["0.25m_2deg"] >= 0.8, full
+    # the lens's distortion is honoured end to end: 0.018 m here, 0.11 m when the keypoints are
+    # left undistorted under the same camera (measured 2026-12-18)
+    queries = json.loads((Path(full[0]["eval"]) / "results.json").read_text())["queries"]
+    assert np.median([q["position_error_m"] for q in queries if q["localized"]]) < 0.05
 
 
 def test_bad_study_options(tmp_path):
