@@ -105,6 +105,7 @@ def main(
             "query": str(Path(query_dir).absolute()),
             "n_points": int(len(m.points_xyz)),
             "n_kpts": m.n_kpts,
+            "n_map_images": len(m.names),
             "n_queries": len(gt_names) if gt_names else len(loc.names),
             "n_localized": len(loc.poses),
             "ground_truth": bool(gt_names),

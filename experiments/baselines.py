@@ -22,7 +22,9 @@ from dglmapsparse.io_utils import to_json
 
 DETERMINISTIC = {"ilp-map", "ilp-query"}  # run once, with the first seed
 CAMERAS = ("cam0", "cam1")  # the training camera, the held-out camera (synthetic names; CMU's are c0, c1)
-RECORD_KEYS = ("method", "slice", "seed", "budget", "n_points", "n_kpts", "recall", "n_queries", "n_localized")
+RECORD_KEYS = (
+    "method", "slice", "seed", "budget", "n_points", "n_kpts", "n_map_images", "recall", "n_queries", "n_localized"
+)  # fmt: skip
 
 
 def stage(name, out, fn, timings):
@@ -37,8 +39,9 @@ def stage(name, out, fn, timings):
     return True
 
 
-def prepare_slice(out, slice_dir, name, held_out, timings, n_labels=500, cameras=CAMERAS):
-    """Localized query sets, the graph with them, and the labels of one slice; returns the graph."""
+def prepare_slice(out, slice_dir, name, held_out, timings, n_labels=500, cameras=CAMERAS, label_solver="cbc"):
+    """Localized query sets, the graph with them, and the labels of one slice (K-Cover on the
+    training queries, by ``label_solver`` with its default time limit); returns the graph."""
     loc = out / "localized" / name
     pairs = slice_dir / "pairs_query_map.txt"
     for split, cam in (("train", cameras[0]), (held_out, cameras[1])):
@@ -60,7 +63,7 @@ def prepare_slice(out, slice_dir, name, held_out, timings, n_labels=500, cameras
     )
     if not (gdir / "labels_train.npz").exists():
         t = time.perf_counter()
-        labels.main(gdir, "train", n_labels)
+        labels.main(gdir, "train", n_labels, kcover.KCoverConfig(solver=label_solver))
         timings[f"label {name}"] = round(time.perf_counter() - t, 1)
     return gdir
 
@@ -221,7 +224,7 @@ def run(out, world, slices, methods, budgets, seeds, conf=None, timings=None, va
     timings = {} if timings is None else timings
     for name in slices:
         held_out = "val" if name == val_slice else "test"
-        gdir = prepare_slice(out, world / name, name, held_out, timings, cameras=cameras)
+        gdir = prepare_slice(out, world / name, name, held_out, timings, cameras=cameras, label_solver=conf.solver)
         if held_out == "test":
             evaluate_slice(out, world / name, name, gdir, methods, budgets, seeds, conf, timings, cameras[1])
     shutil.rmtree(out / "tmp", ignore_errors=True)

@@ -2,7 +2,8 @@
 
     run_experiment.sh [synthetic] [--preset small] [--world-seed 0] [--world-config FILE.json]
                       [--seeds 0,1,2] [--methods random,ilp-map,ilp-query,gat-sum | all] [--table1]
-                      [--budgets N,N,...] [--train-config FILE.json] [--ilp-time-limit 60] [--out DIR] [--quick]
+                      [--budgets N,N,...] [--train-config FILE.json] [--ilp-time-limit 60]
+                      [--ilp-solver cbc|highs|lp-round] [--out DIR] [--quick]
     run_experiment.sh samples                  the bundled kapture samples through the real pipelines
     run_experiment.sh slice4 [slice3 ...] [--data data/cmu] [--quick]   Extended CMU Seasons (cmu.py)
 
@@ -20,13 +21,12 @@ slice3 validating. Finished stages are reused on a rerun; ``--quick``: the tiny 
 every method, four budgets.
 
 May import: dglmapsparse and the study's scripts: analysis, baselines, cmu, figures, gnn_study, probe_world,
-table1.
+samples, table1.
 """
 
 import argparse
 import contextlib
 import json
-import os
 import re
 import shutil
 import signal
@@ -39,16 +39,15 @@ import baselines
 import cmu
 import figures
 import gnn_study
-import numpy as np
 import probe_world
+import samples
 import table1
 from baselines import stage
 
-from dglmapsparse import config, evaluate, graph, kcover, localize_reference, plot_world, sampler, synth, triangulate
-from dglmapsparse.io_utils import InputError, Terminated, atomic_file, run_lock, sigterm_as_interrupt, to_json
+from dglmapsparse import config, evaluate, kcover, plot_world, synth
+from dglmapsparse.io_utils import InputError, Terminated, atomic_file, run_lock, sigterm_as_interrupt
 
 ROOT = Path(__file__).resolve().parents[1]
-SAMPLES = Path(os.environ.get("DGLMAPSPARSE_SAMPLES", ROOT.parent / "shared" / "data" / "kapture-samples"))
 BASELINES = ("random", "ilp-map", "ilp-query")
 METHODS = BASELINES + gnn_study.METHODS
 DEFAULT_METHODS = BASELINES + ("gat-sum",)
@@ -57,101 +56,21 @@ BUDGETS = {
     "tiny": [5, 20, 100, 300],
     "small": [30, 60, 125, 250, 500, 1000, 2000],
     "paper": [5000, 10000, 20000, 40000],
+    "dense": [500, 1000, 2000, 4000, 8000, 16000],
     "cmu": [1000, 2500, 5000, 10000, 20000, 40000],
 }
+# CBC finds no incumbent within a minute on a paper-size slice, while the rounded LP relaxation
+# is optimal there (gap 0, docs/scale.md), so the dense presets' labels and ILPs use it.
+ILP_SOLVERS = {"paper": "lp-round", "dense": "lp-round"}
 
 
-def samples_run(out: Path):
-    vg = SAMPLES / "virtual_gallery"
-    if not (vg / "mapping").is_dir() or not (SAMPLES / "maupertuis").is_dir():
-        sys.exit(f"run_experiment: kapture samples not found under {SAMPLES} (set DGLMAPSPARSE_SAMPLES)")
-    lf = vg / "local_features" / "r2d2_500"
-    feats = dict(
-        keypoints=lf / "keypoints",
-        descriptors=lf / "descriptors",
-        global_features=vg / "global_features" / "AP-GeM-LM18" / "global_features",
-    )
-    timings = {}
-    stage(
-        "triangulate virtual_gallery",
-        out / "vg_map",
-        lambda: triangulate.main(vg / "mapping", out / "vg_map", **feats),
-        timings,
-    )
-    stage(
-        "localize virtual_gallery queries",
-        out / "vg_queries",
-        lambda: localize_reference.main(out / "vg_map", vg / "query", out / "vg_queries", **feats),
-        timings,
-    )
-    stage(
-        "graph virtual_gallery",
-        out / "vg_graph",
-        lambda: graph.main(
-            out / "vg_map",
-            out / "vg_graph",
-            {"test": out / "vg_queries"},
-            splits=["training_camera_0=train", "training_camera_1=test"],
-        ),
-        timings,
-    )
-    stage(
-        "graph maupertuis",
-        out / "maupertuis_graph",
-        lambda: graph.main(SAMPLES / "maupertuis", out / "maupertuis_graph"),
-        timings,
-    )
-
-    report = ["# dglmapsparse run on the bundled kapture samples", ""]
-    stats = out / "vg_queries" / "eval" / "stats.txt"
-    report += [
-        "## virtual_gallery: reference localization (kapture-localization, COLMAP)",
-        "",
-        "```",
-        stats.read_text().strip() if stats.is_file() else "no evaluation",
-        "```",
-        "",
-    ]
-    summary = {}
-    for name in ("vg_graph", "maupertuis_graph"):
-        g, meta = graph.load_graph(out / name)
-        t = time.perf_counter()
-        subs = [sampler.sample_image(g, i) for i in range(g.num_nodes("image"))]
-        sample_s = (time.perf_counter() - t) / len(subs)
-        counts = {f"{nt} nodes": g.num_nodes(nt) for nt in g.ntypes}
-        counts.update({f"{et[1]} edges": g.num_edges(et) for et in g.canonical_etypes})
-        per_image = np.array([[len(s.points), len(s.knn_points), len(s.keypoints)] for s in subs])
-        summary[name] = dict(
-            counts=counts,
-            sample_seconds_per_image=sample_s,
-            mean_points_per_image=per_image[:, 0].mean(),
-            mean_knn_points_per_image=per_image[:, 1].mean(),
-            mean_g1_keypoints_per_image=per_image[:, 2].mean(),
-        )
-        report += [f"## {name}", "", "| what | count |", "|---|---|"]
-        report += [f"| {k} | {v} |" for k, v in counts.items()]
-        report += [
-            "",
-            "Four-hop subgraph per image (mean over images): "
-            f"{per_image[:, 0].mean():.0f} observed points, {per_image[:, 1].mean():.0f} with kNN, "
-            f"{per_image[:, 2].mean():.0f} keypoints feeding g1; {sample_s * 1e3:.1f} ms per sample.",
-            "",
-        ]
-    report += ["## Stage times (s)", ""] + [f"- {k}: {v:.1f}" for k, v in timings.items()] + [""]
-    (out / "report.md").write_text("\n".join(report))
-    (out / "summary.json").write_text(to_json(dict(summary=summary, timings=timings), indent=1))
-    print("\n".join(report))
-    print(f"report: {out / 'report.md'}")
-
-
-def study(out, world, slices, methods, budgets, seeds, train_overrides, ilp_time_limit, timings, val_slice,
+def study(out, world, slices, methods, budgets, seeds, train_overrides, ilp, timings, val_slice,
           cameras=baselines.CAMERAS):  # fmt: skip
     """Every method on the prepared slices, then results.json, Table 1, the figures: the report's
     lines about the methods."""
     base = [m for m in methods if m in BASELINES]
     gnn = [m for m in methods if m in gnn_study.METHODS]
-    conf = kcover.KCoverConfig(time_limit=ilp_time_limit)
-    baselines.run(out, world, slices, base, budgets, seeds, conf, timings, val_slice, cameras)
+    baselines.run(out, world, slices, base, budgets, seeds, ilp, timings, val_slice, cameras)
     if gnn:
         gnn_study.run(out, world, slices, gnn, budgets, seeds, train_overrides, timings, val_slice, cameras)
     records = baselines.collect(out)
@@ -168,8 +87,7 @@ def study(out, world, slices, methods, budgets, seeds, train_overrides, ilp_time
         "",
         "![recall against map size](recall_vs_kpts.png)",
         "",
-        f"ILP solves are limited to {ilp_time_limit:g} s (CBC keeps its best selection, with its gap, in"
-        " `selections/`).",
+        ilp_line(ilp),
         "",
         *["#" + line if line.startswith("# ") else line for line in table1.main(out, methods)],
         "",
@@ -178,6 +96,13 @@ def study(out, world, slices, methods, budgets, seeds, train_overrides, ilp_time
         report += gnn_section(out, gnn, seeds, test, records)
     report += figures.main(out, world)
     return records, report
+
+
+def ilp_line(ilp):
+    if ilp.solver == "lp-round":
+        return "ILPs (labels, ILP(map), ILP(query)) are solved by lp-round: HiGHS's LP relaxation, rounded."
+    where = "(CBC keeps its best selection, with its gap, in `selections/`)"
+    return f"ILP solves are limited to {ilp.time_limit:g} s {where}."
 
 
 def stage_times(timings, t_start):
@@ -195,7 +120,7 @@ def write_report(out, report):
 
 def synthetic_run(
     out: Path, preset: str, world_seed: int, methods, budgets, seeds, world_config=None, train_overrides=None,
-    ilp_time_limit=60.0,
+    ilp=None,
 ):  # fmt: skip
     t_start = time.perf_counter()
     timings = {}
@@ -210,8 +135,9 @@ def synthetic_run(
     synth.check_same_world(world, preset, world_seed, world_config)
     slices = sorted(info["slices"])
     val_slice = baselines.validation_slice(slices)
+    ilp = ilp or kcover.KCoverConfig(time_limit=60.0)
     records, methods_report = study(
-        out, world, slices, methods, budgets, seeds, train_overrides, ilp_time_limit, timings, val_slice
+        out, world, slices, methods, budgets, seeds, train_overrides, ilp, timings, val_slice
     )
     report = [f"# dglmapsparse: synthetic benchmark, preset {preset}, world seed {world_seed}", ""]
     report += [
@@ -261,8 +187,7 @@ def synthetic_run(
     write_report(out, report + stage_times(timings, t_start))
 
 
-def cmu_run(out: Path, data: Path, slices, methods, budgets, seeds, train_overrides=None, ilp_time_limit=60.0,
-            conf=None):  # fmt: skip
+def cmu_run(out: Path, data: Path, slices, methods, budgets, seeds, train_overrides=None, ilp=None, conf=None):
     """Extended CMU Seasons slices under ``data`` (``cmu.py``): checked first, then each turned
     into the study's slice layout under ``out/world``, then the same study."""
     conf = conf or cmu.CMUConfig()
@@ -272,8 +197,9 @@ def cmu_run(out: Path, data: Path, slices, methods, budgets, seeds, train_overri
     for name in slices:
         cmu.prepare_slice(data, name, world / name, conf, stage, timings)
     val_slice = conf.validation_slice if conf.validation_slice in slices else None
+    ilp = ilp or kcover.KCoverConfig(time_limit=60.0)
     records, methods_report = study(
-        out, world, slices, methods, budgets, seeds, train_overrides, ilp_time_limit, timings, val_slice, conf.cameras
+        out, world, slices, methods, budgets, seeds, train_overrides, ilp, timings, val_slice, conf.cameras
     )
     report = [f"# dglmapsparse: Extended CMU Seasons {', '.join(slices)} (data: {data})", ""]
     report += [
@@ -388,6 +314,10 @@ def main(argv=None):
     )
     parser.add_argument("--train-config", type=Path, help="JSON file of TrainConfig fields to change for the GNN")
     parser.add_argument("--ilp-time-limit", type=float, default=60.0, help="seconds per ILP solve (CBC)")
+    parser.add_argument(
+        "--ilp-solver", choices=kcover.SOLVERS, help="K-Cover solver of the labels and the ILP baselines (default: per"
+        f" preset, {', '.join(f'{k}: {v}' for k, v in ILP_SOLVERS.items())}; otherwise cbc)"
+    )  # fmt: skip
     parser.add_argument("--data", type=Path, default=cmu.DATA, help="Extended CMU Seasons slices (default data/cmu)")
     parser.add_argument(
         "--local-features", default=cmu.CMUConfig.local_features, help="CMU: keypoints/descriptors type"
@@ -402,7 +332,7 @@ def main(argv=None):
     if datasets == ["samples"]:
         out = (args.out or ROOT / "runs" / "samples").absolute()
         with locked_run(out):
-            return samples_run(out)
+            return samples.main(out)
     methods = list(METHODS) if args.table1 else args.methods or (list(METHODS) if args.quick else list(DEFAULT_METHODS))
     seeds = args.seeds or ([0] if args.quick else [0, 1, 2])
     preset = "tiny" if args.quick else args.preset
@@ -417,18 +347,19 @@ def main(argv=None):
             out = (args.out or ROOT / "runs" / f"cmu-{'-'.join(slices)}").absolute()
             budgets = args.budgets or BUDGETS["tiny" if args.quick else "cmu"]
             cmu.check(args.data.absolute(), slices, conf)  # before any work, before the run folder exists
+            ilp = kcover.KCoverConfig(time_limit=args.ilp_time_limit, solver=args.ilp_solver or "cbc")
             with locked_run(out):
-                return cmu_run(
-                    out, args.data.absolute(), slices, methods, budgets, seeds, overrides, args.ilp_time_limit, conf
-                )
+                return cmu_run(out, args.data.absolute(), slices, methods, budgets, seeds, overrides, ilp, conf)
         synth.world_config(preset, config=args.world_config)  # a bad config fails before anything is written
         tag = f"-{args.world_config.stem}" if args.world_config else ""
         out = (args.out or ROOT / "runs" / f"synthetic-{preset}-{args.world_seed}{tag}").absolute()
         budgets = args.budgets or BUDGETS[preset]
+        ilp = kcover.KCoverConfig(
+            time_limit=args.ilp_time_limit, solver=args.ilp_solver or ILP_SOLVERS.get(preset, "cbc")
+        )
         with locked_run(out):  # a second run on this folder is refused, not interleaved
             synthetic_run(
-                out, preset, args.world_seed, methods, budgets, seeds, args.world_config, overrides,
-                args.ilp_time_limit,
+                out, preset, args.world_seed, methods, budgets, seeds, args.world_config, overrides, ilp
             )  # fmt: skip
     except InputError as e:
         sys.exit(f"run_experiment: error: {e}")

@@ -2,7 +2,8 @@
 
     python experiments/seed_sweep.py [--seeds 0,1,2,3,4] [--preset small] [--world-config FILE]
                                      [--budgets 125,...,4000] [--ilp-budgets 125,250,500] [--selection-seeds 0,1,2]
-                                     [--gnn gat-sum] [--gnn-seeds 0] [--runs DIR]
+                                     [--gnn gat-sum] [--gnn-seeds 0] [--sizes range|paper] [--ilp-solver S]
+                                     [--runs DIR]
 
 Per world seed it runs the study of ``run_experiment.py`` (generate, localize, graph, labels;
 Random with selection seeds 0, 1, 2, ILP(map), ILP(query) on the test slices; every finished
@@ -15,7 +16,7 @@ range of the Table-1 sizes then ends where Random's curves end, as in the full s
 table of seeds 0-4 in docs/studies.md uses the study's defaults. ``--gnn`` adds GNN methods (trained and
 evaluated as ``gnn_study`` does, with ``--gnn-seeds``) and whether each beats ILP(map) there.
 
-May import: dglmapsparse, baselines, gnn_study, run_experiment.
+May import: dglmapsparse, baselines, gnn_study, probe_world, run_experiment, table1.
 """
 
 import argparse
@@ -26,27 +27,32 @@ from pathlib import Path
 import baselines
 import gnn_study
 import numpy as np
+import probe_world
+import table1
 from baselines import stage
-from run_experiment import BUDGETS, ROOT, int_list
+from kapture.io.features import get_keypoints_fullpath
+from run_experiment import BUDGETS, ILP_SOLVERS, ROOT, int_list
 
 from dglmapsparse import evaluate, kcover, synth
 from dglmapsparse.io_utils import InputError
+from dglmapsparse.kapture_io import read_structure
 
 METHODS = ("random", "ilp-map", "ilp-query")
 KEYS = list(evaluate.THRESHOLDS)
 
 
-def study(out, preset, seed, budgets, ilp_budgets, config=None, selection_seeds=(0, 1, 2), gnn=(), gnn_seeds=(0,)):
+def study(out, preset, seed, budgets, ilp_budgets, config=None, selection_seeds=(0, 1, 2), gnn=(), gnn_seeds=(0,),
+          solver=None):  # fmt: skip
     """The baselines study of one world seed; returns its records (results.json)."""
     world = out / "world"
     stage(f"synth {preset} {seed}", world, lambda: synth.main(preset, seed, world, config=config), {})
     synth.check_same_world(world, preset, seed, config)
     slices = sorted(json.loads((world / "world.json").read_text())["slices"])
-    conf, timings = kcover.KCoverConfig(), {}
+    conf, timings = kcover.KCoverConfig(solver=solver or ILP_SOLVERS.get(preset, "cbc")), {}
     val_slice = baselines.validation_slice(slices)
     for name in slices:
         held_out = "val" if name == val_slice else "test"
-        gdir = baselines.prepare_slice(out, world / name, name, held_out, timings)
+        gdir = baselines.prepare_slice(out, world / name, name, held_out, timings, label_solver=conf.solver)
         if held_out == "test":
             sl = world / name
             baselines.evaluate_slice(out, sl, name, gdir, ["random"], budgets, selection_seeds, conf, timings)
@@ -57,9 +63,14 @@ def study(out, preset, seed, budgets, ilp_budgets, config=None, selection_seeds=
     return baselines.collect(out), json.loads((world / "world.json").read_text())
 
 
-def smallest_sizes(records, n_sizes=2, upper_from=None, methods=METHODS):
-    """Recall per method at the two smallest Table-1 sizes: {method: (sizes, thresholds) array}."""
-    at = baselines.table_sizes(records, upper_from=upper_from)[:n_sizes]
+def smallest_sizes(records, n_sizes=2, upper_from=None, methods=METHODS, sizes="range"):
+    """Recall per method at the two smallest Table-1 sizes: {method: (sizes, thresholds) array}.
+    ``sizes``: "range" spreads them over the range every curve covers (``baselines.table_sizes``),
+    "paper" takes the paper's fractions of the full map (``table1.sizes``)."""
+    if sizes == "paper":
+        at = table1.sizes(records)[:n_sizes]
+    else:
+        at = baselines.table_sizes(records, upper_from=upper_from)[:n_sizes]
     sparse = [r for r in records if r["method"] != "full" and r["recall"]]
     by_key = {key: evaluate.interpolate_recall(sparse, at, key) for key in KEYS}
     return at, {m: np.array([by_key[key][m] for key in KEYS]).T for m in methods}
@@ -88,24 +99,66 @@ def table(rows, gnn=()):
     return lines
 
 
-def main(seeds, preset, budgets, ilp_budgets, runs, config=None, selection_seeds=(0, 1, 2), gnn=(), gnn_seeds=(0,)):
-    rows = []
+def keypoints_per_image(kapture_dir):
+    """Mean keypoints per image of a kapture, from its keypoint files' sizes (kapture's layout:
+    raw arrays of dsize values of dtype per keypoint)."""
+    kd = read_structure(kapture_dir)
+    ftype, conf = next(iter(kd.keypoints.items()))
+    size = conf.dsize * np.dtype(conf.dtype).itemsize
+    return float(np.mean([Path(get_keypoints_fullpath(ftype, str(kapture_dir), name)).stat().st_size / size
+                          for name in conf]))  # fmt: skip
+
+
+def world_row(seed, world, info):
+    """What the world is, per seed: density (keypoints per map and query image, observations per
+    point), the appearance probe and retrieval (probe_world.py, from the hidden classes)."""
+    slices = sorted(info["slices"])
+    per = [info["slices"][s] for s in slices]
+    probe = probe_world.main(world, slices, echo=False)
+    return dict(
+        seed=seed,
+        map_kpts_per_image=float(np.mean([p["n_map_observations"] / p["n_map_images"] for p in per])),
+        obs_per_point=float(np.mean([p["n_map_observations"] / p["n_map_points"] for p in per])),
+        query_kpts_per_image=float(np.mean([keypoints_per_image(world / s / "query") for s in slices])),
+        map_images=int(np.mean([p["n_map_images"] for p in per])),
+        probe=probe["mean"]["descriptor"],
+        probe_range=(min(r["descriptor"] for r in probe["slices"].values()),
+                     max(r["descriptor"] for r in probe["slices"].values())),  # fmt: skip
+        retrieval=probe["mean"]["retrieval_success"],
+    )
+
+
+def world_table(rows):
+    lines = ["| world seed | map kpts per map image | obs per point | query kpts per image | map images per slice"
+             " | descriptor probe (slices) | retrieval within 5 m (cam1) |", "|---" * 7 + "|"]  # fmt: skip
+    for r in rows:
+        lo, hi = r["probe_range"]
+        lines.append(f"| {r['seed']} | {r['map_kpts_per_image']:,.0f} | {r['obs_per_point']:.2f} | "
+                     f"{r['query_kpts_per_image']:,.0f} | {r['map_images']} | {r['probe']:.3f} ({lo:.3f}-{hi:.3f}) | "
+                     f"{r['retrieval']:.3f} |")  # fmt: skip
+    return lines
+
+
+def main(seeds, preset, budgets, ilp_budgets, runs, config=None, selection_seeds=(0, 1, 2), gnn=(), gnn_seeds=(0,),
+         sizes="range", solver=None):  # fmt: skip
+    rows, worlds = [], []
     for seed in seeds:
         tag = f"-{Path(config).stem}" if config else ""
         out = (runs / f"synthetic-{preset}-{seed}{tag}").absolute()
         out.mkdir(parents=True, exist_ok=True)
-        records, info = study(out, preset, seed, budgets, ilp_budgets, config, selection_seeds, gnn, gnn_seeds)
+        records, info = study(out, preset, seed, budgets, ilp_budgets, config, selection_seeds, gnn, gnn_seeds, solver)
         # with fewer ILP budgets, Random's curves (which reach the largest budget) bound the
         # range, as they do in the full study, so the sizes are the full study's
         upper = "random" if ilp_budgets != budgets else None
-        at, recall = smallest_sizes(records, upper_from=upper, methods=METHODS + tuple(gnn))
+        at, recall = smallest_sizes(records, upper_from=upper, methods=METHODS + tuple(gnn), sizes=sizes)
         full = [r for r in records if r["method"] == "full"]
         full_recall = np.average([r["recall"]["5m_10deg"] for r in full], weights=[r["n_queries"] for r in full])
         tests = sorted({r["slice"] for r in full})
         retrieval = np.mean([info["slices"][s]["retrieval_success"]["cam1"] for s in tests])
         rows.append((seed, at, recall, float(full_recall), float(retrieval)))
-        print("\n".join(table(rows[-1:], gnn)), flush=True)
-    lines = table(rows, gnn)
+        worlds.append(world_row(seed, out / "world", info))
+        print("\n".join(world_table(worlds[-1:]) + [""] + table(rows[-1:], gnn)), flush=True)
+    lines = world_table(worlds) + [""] + table(rows, gnn)
     holds = sum(ordering_holds(recall) for _, _, recall, _, _ in rows)
     lines += [
         "",
@@ -130,6 +183,14 @@ if __name__ == "__main__":
         "--gnn", default="", help=f"GNN methods to add (comma-separated: {','.join(gnn_study.METHODS)})"
     )
     parser.add_argument("--gnn-seeds", type=int_list, default=[0], help="training (and selection) seeds of the GNN")
+    parser.add_argument(
+        "--sizes",
+        choices=("range", "paper"),
+        default="range",
+        help="the two smallest sizes: spread over the range every curve covers (range), or the paper's fractions of"
+        " the full map (paper, as table1.md)",
+    )
+    parser.add_argument("--ilp-solver", choices=kcover.SOLVERS, help="labels' and ILPs' solver (default: per preset)")
     parser.add_argument("--runs", type=Path, default=ROOT / "runs", help="folder of the run folders")
     args = parser.parse_args()
     budgets = args.budgets or BUDGETS[args.preset]
@@ -140,6 +201,6 @@ if __name__ == "__main__":
         if unknown:
             raise InputError("--gnn", f"unknown method(s) {unknown}; choose from {','.join(gnn_study.METHODS)}")
         main(args.seeds, args.preset, budgets, ilp_budgets, args.runs, args.world_config, args.selection_seeds, gnn,
-             args.gnn_seeds)  # fmt: skip
+             args.gnn_seeds, args.sizes, args.ilp_solver)  # fmt: skip
     except InputError as e:
         sys.exit(f"seed_sweep: error: {e}")

@@ -36,6 +36,8 @@ ROWS = {  # results.json method name: the paper's row label
     "ilp-query": "ILP(query)",
 }
 KEYS = tuple(evaluate.THRESHOLDS)
+GRAPH_SIZES = json.loads((ROOT / "data" / "paper" / "graph_sizes.json").read_text())
+PAPER_MAP_IMAGES = float(np.mean([row[GRAPH_SIZES["columns"].index("V_m")] for row in GRAPH_SIZES["rows"]]))
 LABELS = {"0.25m_2deg": "0.25 m, 2°", "0.5m_5deg": "0.5 m, 5°", "5m_10deg": "5 m, 10°"}
 
 
@@ -92,6 +94,16 @@ def markdown(records, methods=None, paper=None, setting="synthetic"):
     present = [m for m in ROWS if m in got[KEYS[0]] and (methods is None or m in methods)]
     n_seeds = {m: got[KEYS[0]][m][2] for m in present}
     full = np.mean([r["n_kpts"] for r in records if r["method"] == "full"])
+    images = [r.get("n_map_images") for r in records if r["method"] == "full"]
+    per_image = ""
+    if images and all(images):  # results of runs before 2026-12-18 do not carry it
+        n = np.mean(images)
+        per_image = (
+            f" Per map image ({n:,.0f} map images per test slice) that is "
+            + " / ".join(f"{a / n:.1f}" for a in at)
+            + f" kpts; the paper's {' / '.join(f'{p / PAPER_MAP_IMAGES:.0f}' for p in paper['sizes_kpts'])}"
+            f" over the mean of {PAPER_MAP_IMAGES:,.0f} map images of its test slices (its appendix)."
+        )
     lines = [
         "# Table 1, measured",
         "",
@@ -101,7 +113,9 @@ def markdown(records, methods=None, paper=None, setting="synthetic"):
         f" are the paper's fractions of the full map ({full:,.0f}"
         " kpts here, 2.8 × 10⁶ in the paper): "
         + ", ".join(f"{int(a):,} (≙ {p / 1e4:g} × 10⁴)" for a, p in zip(at, paper["sizes_kpts"]))
-        + ". – : a curve does not reach that size.",
+        + "."
+        + per_image
+        + " – : a curve does not reach that size.",
         "",
         *_header(at, lambda x: f"{int(x):,}"),
     ]

@@ -135,6 +135,26 @@ def test_observation_counts_do_not_grow_with_distance(one_lane_street):
     assert far_near > 1.08 and min(near_lane.values()) < 0.8, ratios
 
 
+def test_dense_preset_has_the_papers_density_and_split(tmp_path):
+    """``dense``: a CMU slice's keypoints per map image (the paper's appendix: 1,645-2,325) and
+    track lengths (6.3-7.1), on enough slices, map images and camera-1 queries for the paper's
+    split. A 30 m piece of its street (one slice) stands in for the whole, to keep the test short."""
+    preset = synth.PRESETS["dense"]
+    conf = preset.world
+    frames = len(synth.session_cameras(conf, np.random.default_rng(0))) // 2
+    map_images = 2 * frames * len(conf.map_seasons)
+    test_queries = (preset.n_slices - 1) * frames * len(conf.query_seasons)  # camera 1 of the test slices
+    assert preset.n_slices >= 4 and map_images >= 200 and test_queries >= 600, (map_images, test_queries)
+    summary = synth.generate_slice(tmp_path / "slice", synth.world_config("dense", {"street_length": 30.0}), 3)
+    per_image = summary["n_map_observations"] / summary["n_map_images"]
+    per_point = summary["n_map_observations"] / summary["n_map_points"]
+    assert 1600 <= per_image <= 2400 and 5 <= per_point <= 8, (per_image, per_point)
+    # query images in the same range (fewer than a map image: winter has lost its leaves)
+    folder = tmp_path / "slice" / "query" / "reconstruction" / "keypoints" / "r2d2"
+    per_query = np.mean([p.stat().st_size / (3 * 4) for p in folder.glob("**/*.kpt")])  # float32 x, y, scale
+    assert 1600 <= per_query <= 2400, per_query
+
+
 def test_methods_never_read_the_truth():
     # the side file (truth/world.npz) is named only by its writer, the plot and the analysis
     # scripts of experiments/; the study reports what they find but feeds nothing to a method
@@ -300,16 +320,20 @@ FROZEN = {
     "version": 2,
     "small": "ad8e998522558ee5e64dded27278b993130de5d60ceb67b3f5de5d6ec2d68949",
     "tiny": "00ec81ab06eea5d908cb48e3b5ffb09b9b9bba0ec2983c75107a43972852b9cd",
+    "paper": "bb507537875b06cc647e31130a2b2023389faf54cde74c638eb2e8a4a51d9019",
+    "dense": "46b84bb9f6869e16a39ad0e0a0534da9b7a0d4f905d00b13bb51cc882e2002bd",  # fixed 2026-12-18, before any GNN
 }
+FROZEN_SLICES = {"small": 3, "tiny": 1, "paper": 1, "dense": 4}
 
 
 def test_default_worlds_are_frozen_at_this_version():
     from dataclasses import asdict
 
     assert synth.WORLD_VERSION == FROZEN["version"], "update FROZEN with the new version's digests"
-    for preset in ("small", "tiny"):
+    for preset, n_slices in FROZEN_SLICES.items():
         conf = json.dumps(asdict(synth.PRESETS[preset].world), sort_keys=True)
         assert hashlib.sha256(conf.encode()).hexdigest() == FROZEN[preset], preset
+        assert synth.PRESETS[preset].n_slices == n_slices, preset
 
 
 def test_pairs_are_kapture_localization_retrieval_on_the_global_features(tiny, tmp_path):

@@ -1,11 +1,11 @@
 """The synthetic world's parameters: the classes, seasons, appearance and retrieval settings, every
-field of ``WorldConfig``, the presets (``tiny``, ``small``, ``paper``), and ``world_config``,
+field of ``WorldConfig``, the presets (``tiny``, ``small``, ``paper``, ``dense``), and ``world_config``,
 which applies a JSON config and overrides and checks the result.
 
 May import: config, io_utils.
 """
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Dict, Tuple
 
 from ..config import override, read_json
@@ -146,23 +146,29 @@ class Preset:
     world: WorldConfig
 
 
+# the paper's appendix table for one CMU slice: ~1,400 map images, 420k points, 2.8M kpts
+PAPER_SLICE = WorldConfig(
+    street_length=234.0,
+    facade_density=43.5,
+    crown_points=7000,
+    ground_density=10.9,
+    pole_density=219.0,
+    car_points=510,
+    # CMU maps hold many short tracks (6.7 observations per point in the paper's table)
+    detect=dict(facade=0.23, pole=0.25, foliage=0.31, ground=0.77, car=0.3),
+)
+
 PRESETS = {
     "tiny": Preset(1, WorldConfig(street_length=24.0, frame_spacing=4.0)),
     "small": Preset(3, WorldConfig()),
-    # the paper's appendix table for one CMU slice: ~1,400 map images, 420k points, 2.8M kpts
-    "paper": Preset(
-        1,
-        WorldConfig(
-            street_length=234.0,
-            facade_density=43.5,
-            crown_points=7000,
-            ground_density=10.9,
-            pole_density=219.0,
-            car_points=510,
-            # CMU maps hold many short tracks (6.7 observations per point in the paper's table)
-            detect=dict(facade=0.23, pole=0.25, foliage=0.31, ground=0.77, car=0.3),
-        ),
-    ),
+    "paper": Preset(1, PAPER_SLICE),
+    # The paper slice's world (about 2,000 keypoints per map image, 6 observations per point) on
+    # streets short enough that the paper's split runs as written on several slices: 4 slices of
+    # 420 map images; camera 1 of the 3 test slices holds 630 test queries. With small's
+    # appearance a point's mean descriptor tells its class better at this density (the probe:
+    # 0.846-0.850 against small's 0.78, at the range's edge), so points take their class's words
+    # less often: probe 0.768 with 0.6 (0.804-0.813 with 0.7; measured on one slice of seeds 1, 2).
+    "dense": Preset(4, replace(PAPER_SLICE, street_length=70.0, appearance=Appearance(preferred=0.6))),
 }
 
 
