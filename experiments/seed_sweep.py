@@ -7,14 +7,18 @@
 
 Per world seed it runs the study of ``run_experiment.py`` (generate, localize, graph, labels;
 Random with selection seeds 0, 1, 2, ILP(map), ILP(query) on the test slices; every finished
-stage is reused) into ``DIR/synthetic-PRESET-SEED[-CONFIG]``, then reports at the two smallest
-Table-1 sizes (each curve interpolated at equal #kpts, as ``report.md`` does) the recall of
-every method at the three thresholds, averaged over the test slices, and whether
-ILP(query) > ILP(map) > Random holds there at every threshold. ``--ilp-budgets`` restricts the
-ILPs to fewer budgets and ``--selection-seeds`` Random to fewer seeds, for a quicker look (the
-range of the Table-1 sizes then ends where Random's curves end, as in the full study); the
-table of seeds 0-4 in docs/studies.md uses the study's defaults. ``--gnn`` adds GNN methods (trained and
-evaluated as ``gnn_study`` does, with ``--gnn-seeds``) and whether each beats ILP(map) there.
+stage is reused) into ``DIR/synthetic-PRESET-SEED[-CONFIG]``, then reports the world
+(``world_row``: keypoints per map and query image, observations per point, the appearance probe
+of ``probe_world.py``, retrieval) and, at the two smallest Table-1 sizes (each curve
+interpolated at equal #kpts, as ``report.md`` does), the recall of every method at the three
+thresholds, averaged over the test slices, and whether ILP(query) > ILP(map) > Random holds
+there at every threshold. ``--sizes paper`` takes those sizes as ``table1.md`` does (the paper's
+fractions of the full map), ``range`` (the default) spreads them over the range every curve
+covers. ``--ilp-budgets`` restricts the ILPs to other budgets and ``--selection-seeds`` Random to
+fewer seeds, for a quicker look (the range of the Table-1 sizes then ends where Random's curves
+end, as in the full study); the table of seeds 0-4 in docs/studies.md uses the study's defaults.
+``--gnn`` adds GNN methods (trained and evaluated as ``gnn_study`` does, with ``--gnn-seeds``)
+and whether each beats ILP(map) there.
 
 May import: dglmapsparse, baselines, gnn_study, probe_world, run_experiment, table1.
 """

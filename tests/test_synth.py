@@ -149,6 +149,10 @@ def test_dense_preset_has_the_papers_density_and_split(tmp_path):
     per_image = summary["n_map_observations"] / summary["n_map_images"]
     per_point = summary["n_map_observations"] / summary["n_map_points"]
     assert 1600 <= per_image <= 2400 and 5 <= per_point <= 8, (per_image, per_point)
+    # every class's tracks shortened alike: foliage stays the most observed (what changes), the
+    # ground no longer far ahead (the paper slice's rates: ground 10.9, foliage 5.6 per point)
+    obs = summary["mean_map_obs_per_class"]
+    assert obs["foliage"] >= max(obs["facade"], obs["ground"]) and obs["ground"] < 1.1 * obs["foliage"], obs
     # query images in the same range (fewer than a map image: winter has lost its leaves)
     folder = tmp_path / "slice" / "query" / "reconstruction" / "keypoints" / "r2d2"
     per_query = np.mean([p.stat().st_size / (3 * 4) for p in folder.glob("**/*.kpt")])  # float32 x, y, scale
@@ -321,7 +325,7 @@ FROZEN = {
     "small": "ad8e998522558ee5e64dded27278b993130de5d60ceb67b3f5de5d6ec2d68949",
     "tiny": "00ec81ab06eea5d908cb48e3b5ffb09b9b9bba0ec2983c75107a43972852b9cd",
     "paper": "bb507537875b06cc647e31130a2b2023389faf54cde74c638eb2e8a4a51d9019",
-    "dense": "46b84bb9f6869e16a39ad0e0a0534da9b7a0d4f905d00b13bb51cc882e2002bd",  # fixed 2026-12-18, before any GNN
+    "dense": "ba488a0490f6e282c327dd4a25a94f38d0b23a7afa5a2138039df9d35ab91256",  # fixed 2026-12-18, before any GNN
 }
 FROZEN_SLICES = {"small": 3, "tiny": 1, "paper": 1, "dense": 4}
 

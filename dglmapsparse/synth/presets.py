@@ -158,6 +158,13 @@ PAPER_SLICE = WorldConfig(
     detect=dict(facade=0.23, pole=0.25, foliage=0.31, ground=0.77, car=0.3),
 )
 
+# Detection rates that shorten every class's tracks by one factor: each class's mean observations
+# per map point is 0.55 x small's (facade 5.8, pole 6.9, foliage 7.2, ground 6.8; cars, seen in one
+# session, 2.3), 6.4 per point in all. The paper slice's rates, small's times 0.385, leave the
+# ground's salient points at full rate (min(1, rate x saliency)) and make it the most observed class
+# (10.9 against foliage's 5.6), so that ILP(map) kept 97 % ground points on world seed 0.
+DENSE_DETECT = dict(facade=0.23, pole=0.24, foliage=0.41, ground=0.29, car=0.3)
+
 PRESETS = {
     "tiny": Preset(1, WorldConfig(street_length=24.0, frame_spacing=4.0)),
     "small": Preset(3, WorldConfig()),
@@ -168,7 +175,9 @@ PRESETS = {
     # appearance a point's mean descriptor tells its class better at this density (the probe:
     # 0.846-0.850 against small's 0.78, at the range's edge), so points take their class's words
     # less often: probe 0.768 with 0.6 (0.804-0.813 with 0.7; measured on one slice of seeds 1, 2).
-    "dense": Preset(4, replace(PAPER_SLICE, street_length=70.0, appearance=Appearance(preferred=0.6))),
+    "dense": Preset(
+        4, replace(PAPER_SLICE, street_length=70.0, detect=DENSE_DETECT, appearance=Appearance(preferred=0.6))
+    ),
 }
 
 
