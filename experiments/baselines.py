@@ -41,7 +41,8 @@ def stage(name, out, fn, timings):
 
 def prepare_slice(out, slice_dir, name, held_out, timings, n_labels=500, cameras=CAMERAS, label_solver="cbc"):
     """Localized query sets, the graph with them, and the labels of one slice (K-Cover on the
-    training queries, by ``label_solver`` with its default time limit); returns the graph."""
+    training queries, by ``label_solver`` with its default time limit; none when ``n_labels`` is
+    0: the baselines do not need them); returns the graph."""
     loc = out / "localized" / name
     pairs = slice_dir / "pairs_query_map.txt"
     for split, cam in (("train", cameras[0]), (held_out, cameras[1])):
@@ -61,7 +62,7 @@ def prepare_slice(out, slice_dir, name, held_out, timings, n_labels=500, cameras
         ),  # fmt: skip
         timings,
     )
-    if not (gdir / "labels_train.npz").exists():
+    if n_labels and not (gdir / "labels_train.npz").exists():
         t = time.perf_counter()
         labels.main(gdir, "train", n_labels, kcover.KCoverConfig(solver=label_solver))
         timings[f"label {name}"] = round(time.perf_counter() - t, 1)

@@ -56,12 +56,13 @@ BUDGETS = {
     "tiny": [5, 20, 100, 300],
     "small": [30, 60, 125, 250, 500, 1000, 2000],
     "paper": [5000, 10000, 20000, 40000],
-    "dense": [500, 1000, 2000, 4000, 8000, 16000],
+    "dense": [250, 500, 1000, 2000, 4000, 10000],
     "cmu": [1000, 2500, 5000, 10000, 20000, 40000],
 }
 # CBC finds no incumbent within a minute on a paper-size slice, while the rounded LP relaxation
-# is optimal there (gap 0, docs/scale.md), so the dense presets' labels and ILPs use it.
-ILP_SOLVERS = {"paper": "lp-round", "dense": "lp-round"}
+# is optimal there (gap 0, docs/scale.md). On a dense slice (a third of its points) CBC ends
+# within the minute with gaps of at most 0.8 %, the rounding leaves up to 47 %: dense uses CBC.
+ILP_SOLVERS = {"paper": "lp-round"}
 
 
 def study(out, world, slices, methods, budgets, seeds, train_overrides, ilp, timings, val_slice,

@@ -30,6 +30,7 @@ from pathlib import Path
 
 import baselines
 import gnn_study
+import kapture
 import numpy as np
 import probe_world
 import table1
@@ -39,7 +40,7 @@ from run_experiment import BUDGETS, ILP_SOLVERS, ROOT, int_list
 
 from dglmapsparse import evaluate, kcover, synth
 from dglmapsparse.io_utils import InputError
-from dglmapsparse.kapture_io import read_structure
+from dglmapsparse.kapture_io import read_kapture
 
 METHODS = ("random", "ilp-map", "ilp-query")
 KEYS = list(evaluate.THRESHOLDS)
@@ -56,7 +57,8 @@ def study(out, preset, seed, budgets, ilp_budgets, config=None, selection_seeds=
     val_slice = baselines.validation_slice(slices)
     for name in slices:
         held_out = "val" if name == val_slice else "test"
-        gdir = baselines.prepare_slice(out, world / name, name, held_out, timings, label_solver=conf.solver)
+        labels = 500 if gnn else 0  # the GNN's training labels; the baselines need none
+        gdir = baselines.prepare_slice(out, world / name, name, held_out, timings, labels, label_solver=conf.solver)
         if held_out == "test":
             sl = world / name
             baselines.evaluate_slice(out, sl, name, gdir, ["random"], budgets, selection_seeds, conf, timings)
@@ -106,7 +108,7 @@ def table(rows, gnn=()):
 def keypoints_per_image(kapture_dir):
     """Mean keypoints per image of a kapture, from its keypoint files' sizes (kapture's layout:
     raw arrays of dsize values of dtype per keypoint)."""
-    kd = read_structure(kapture_dir)
+    kd = read_kapture(kapture_dir, skip=(kapture.Observations, kapture.Matches, kapture.Points3d))
     ftype, conf = next(iter(kd.keypoints.items()))
     size = conf.dsize * np.dtype(conf.dtype).itemsize
     return float(np.mean([Path(get_keypoints_fullpath(ftype, str(kapture_dir), name)).stat().st_size / size

@@ -174,7 +174,8 @@ PRESETS = {
     # 420 map images; camera 1 of the 3 test slices holds 630 test queries. With small's
     # appearance a point's mean descriptor tells its class better at this density (the probe:
     # 0.846-0.850 against small's 0.78, at the range's edge), so points take their class's words
-    # less often: probe 0.768 with 0.6 (0.804-0.813 with 0.7; measured on one slice of seeds 1, 2).
+    # less often: probe 0.768 with 0.6, 0.804-0.813 with 0.7 (one slice of seeds 1, 2, with the
+    # paper slice's rates; with DENSE_DETECT 0.763 on world seed 0).
     "dense": Preset(
         4, replace(PAPER_SLICE, street_length=70.0, detect=DENSE_DETECT, appearance=Appearance(preferred=0.6))
     ),
