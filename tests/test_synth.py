@@ -370,6 +370,28 @@ def test_retrieval_can_fail_and_pose_pairs_remain_an_option(tmp_path):
     assert summary["retrieval_success"] == {"cam0": 1.0, "cam1": 1.0}
 
 
+def test_seed_sweep_world_row_reads_the_world(tiny):
+    """seed_sweep's world table: keypoints per image from the files (kapture's layout), the
+    density from world.json, the probe and retrieval of probe_world."""
+    import sys
+
+    sys.path.insert(0, str(ROOT / "experiments"))
+    from seed_sweep import keypoints_per_image, world_row
+
+    query = tiny / "slice0" / "query"
+    kd = kapture_io.read_kapture(query)
+    sizes = []
+    for name in kd.keypoints["r2d2"]:
+        path = kapture.io.features.get_keypoints_fullpath("r2d2", str(query), name)
+        sizes.append(len(kapture.io.features.image_keypoints_from_file(path, np.float32, 3)))
+    assert keypoints_per_image(query) == pytest.approx(np.mean(sizes))
+    info = json.loads((tiny / "world.json").read_text())
+    row = world_row(0, tiny, info)
+    s = info["slices"]["slice0"]
+    assert row["map_kpts_per_image"] == pytest.approx(s["n_map_observations"] / s["n_map_images"])
+    assert row["query_kpts_per_image"] == pytest.approx(np.mean(sizes)) and 0.5 < row["probe"] <= 1
+
+
 # ... and so is what the generator makes of them (a few files of tiny, seed 0). The pairs file's
 # scores are products of global features (kapture-localization's get_similarity, through BLAS),
 # whose last digits differ between OpenBLAS's CPU kernels (here: Zen/Haswell, Sandybridge,
