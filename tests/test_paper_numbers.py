@@ -42,7 +42,7 @@ def records_from(values, full_kpts=2.8e6, sizes=(30000, 50000, 100000, 200000)):
     recs = []
     for s in ("slice1", "slice2"):
         recs.append(dict(method="full", slice=s, seed=None, budget=0, n_kpts=full_kpts, n_points=1, n_queries=10,
-                         recall={k: 1.0 for k in KEYS}))  # fmt: skip
+                         n_map_images=1400, recall={k: 1.0 for k in KEYS}))  # fmt: skip
         for method, by_threshold in values.items():
             for j, kpts in enumerate(sizes):
                 recall = {k: by_threshold[k][j] for k in KEYS}
@@ -62,6 +62,9 @@ def test_table1_md_sets_the_paper_beside_the_measured_cell_by_cell_and_claim_by_
     gat_mean = {k: [v - 0.01 for v in rows["gat-sum"][k]] for k in KEYS}
     lines, at, _ = table1.markdown(records_from({**rows, "gat-mean": gat_mean}))
     assert list(at) == [30000, 50000, 100000, 200000]
+    # kpts per map image, here and in the paper (30,000 over its mean of 1,368 test map images)
+    assert "Per map image (1,400 map images per test slice) that is 21.4 / 35.7 / 71.4 / 142.9 kpts" in lines[2]
+    assert "the paper's 22 / 37 / 73 / 146 over the mean of 1,368 map images" in lines[2]
     diffs = section(lines, "# Measured − the paper, per cell")
     assert len(diffs) == 8 and all(c.strip() == "+0.000" for line in diffs for c in line.split("|")[2:-1])
     verdicts = {
