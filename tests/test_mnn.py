@@ -135,6 +135,20 @@ def test_an_outlying_descriptor_does_not_send_its_pair_to_exact_arithmetic():
     assert stats.rechecked.get("float64", 0) > 0 and stats.rechecked.get("exact", 0) == 0
 
 
+def test_a_descriptor_whose_float32_norm_overflows_is_matched_exactly():
+    # a bit flip in a descriptor file's exponent (found by the fuzz test): values near 1e37-1e38,
+    # finite, whose float32 norm overflows; the products still fit float32, the bounds are float64
+    rng = np.random.default_rng(17)
+    q = rng.normal(size=(40, 32)).astype(np.float32)
+    m = (q + 0.1 * rng.normal(size=(40, 32))).astype(np.float32)
+    m[3, :4] = np.float32(1.7e37) * np.sign(q[:, :4].sum(axis=0))  # first pair's best for many rows
+    m[9, 0] = np.float32(-3e38)
+    assert not np.isfinite(np.linalg.norm(m[3].astype(np.float32)) ** 2)
+    x = (q, np.array([0, 40]), m, np.array([0, 40]), np.array([0]), np.array([0]))
+    got = localize.mutual_matches(*x, precision="float32")
+    assert np.array_equal(got, brute_force(*x)) and len(got) >= 5
+
+
 def test_a_tie_float64_cannot_tell_is_decided_by_fractions():
     # 1 against 1 + 2^-80: equal in float32 and in float64, not exactly
     q = np.array([[1.0, 2.0**-40, 0.0, 0.0]], dtype=np.float32)

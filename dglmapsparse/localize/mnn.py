@@ -121,12 +121,14 @@ def _decide_rows(d, blk, rows, q_lo, m_lo, rv, cm, e2, stats):
     stats.rechecked["float64"] = stats.rechecked.get("float64", 0) + len(rows)
     t = time.perf_counter()
     sub = blk.rows(rows).cpu().numpy()
-    k, j = np.nonzero(sub >= (rv[rows] - e2)[:, None])  # the row's exact best is among these
+    # the row's exact best is among these (written as "not below": an overflowed float32 value or
+    # bound, NaN, leaves the entry among the candidates rather than dropping it)
+    k, j = np.nonzero(~(sub < (rv[rows] - e2)[:, None]))
     i = rows[k]
     pick = exact_best(d, k, q_lo + i, m_lo + j, len(rows), j)
     best_j = j[pick]
     cols, inverse = np.unique(best_j, return_inverse=True)
-    ci, cc = np.nonzero(blk.cols(cols) >= (cm[cols] - e2)[None, :])  # and the column's among these
+    ci, cc = np.nonzero(~(blk.cols(cols) < (cm[cols] - e2)[None, :]))  # and the column's among these
     cpick = exact_best(d, cc, q_lo + ci, m_lo + cols[cc], len(cols), ci)
     mutual = ci[cpick][inverse] == rows
     stats.recheck_seconds += time.perf_counter() - t
@@ -248,7 +250,8 @@ def _match_batch(d, q_lo, q_hi, m_lo, m_hi, norms, precision, buf, stats):
     c2 = _column_second(blk, groups, p, r, c)
     alone = (np.bincount(r, minlength=b * n)[r] == 1) & (np.bincount(cf, minlength=b * w)[cf] == 1)
     margin = e2r[r]
-    sure = (v == rv[r]) & (v == cm.ravel()[cf]) & alone & (rv[r] - r2 > margin) & (cm.ravel()[cf] - c2 > margin)
+    with np.errstate(invalid="ignore"):  # overflowed products (inf - inf): not sure, decided again
+        sure = (v == rv[r]) & (v == cm.ravel()[cf]) & alone & (rv[r] - r2 > margin) & (cm.ravel()[cf] - c2 > margin)
     found = [(p[sure], r[sure] - p[sure] * n, c[sure])]
     unsure = np.unique(r[~sure])
     for k in np.union1d(np.unique(pr[unsure]), crowded):  # pairs with rows to decide again

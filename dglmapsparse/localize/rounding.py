@@ -66,6 +66,17 @@ def candidate_precisions(precision, device):
     return ["float32"] + [p for p, names in CPU_FLAGS.items() if flags & set(names)]
 
 
+def _norms(x):
+    """Row norms as float64, each at least its exact value: float32 norms are within 128 x 2^-24
+    of exact (relative), 2^-16 more covers them; rows whose float32 norm overflows (a damaged
+    descriptor of huge values) are computed again in float64."""
+    norms = torch.linalg.vector_norm(x, dim=1).double()
+    over = ~torch.isfinite(norms)
+    if bool(over.any()):
+        norms[over] = torch.linalg.vector_norm(x[over].double(), dim=1)
+    return norms * (1 + 2.0**-16)
+
+
 class Descriptors:
     """Query and map descriptors: float32 on the host (for the exact decisions) and on the device,
     the reduced types (scaled to norms <= 1) on the device as needed; their norms."""
@@ -75,9 +86,8 @@ class Descriptors:
         self.host = {"q": np.asarray(q_desc, dtype=np.float32), "m": np.asarray(m_desc, dtype=np.float32)}
         self.q = {"float32": torch.as_tensor(self.host["q"]).to(self.device)}
         self.m = {"float32": torch.as_tensor(self.host["m"]).to(self.device)}
-        # float32 norms are within 128 x 2^-24 of exact (relative): 2^-16 more covers them
-        self.q_norm = torch.linalg.vector_norm(self.q["float32"], dim=1) * (1 + 2.0**-16)
-        self.m_norm = torch.linalg.vector_norm(self.m["float32"], dim=1) * (1 + 2.0**-16)
+        self.q_norm = _norms(self.q["float32"])
+        self.m_norm = _norms(self.m["float32"])
         self.scale = {"float32": (1.0, 1.0)}
         self.cache = {}
 
