@@ -30,7 +30,7 @@ import table1
 from dglmapsparse import evaluate, graph, select_points, sparsify, synth
 
 KEYS = tuple(evaluate.THRESHOLDS)
-PAPER_GRAPH_SIZES = table1.PAPER.parent / "graph_sizes.json"  # the appendix's table
+PAPER_GRAPH_SIZES = table1.PAPER_GRAPH_SIZES
 
 
 def _plt():

@@ -36,8 +36,7 @@ ROWS = {  # results.json method name: the paper's row label
     "ilp-query": "ILP(query)",
 }
 KEYS = tuple(evaluate.THRESHOLDS)
-GRAPH_SIZES = json.loads((ROOT / "data" / "paper" / "graph_sizes.json").read_text())
-PAPER_MAP_IMAGES = float(np.mean([row[GRAPH_SIZES["columns"].index("V_m")] for row in GRAPH_SIZES["rows"]]))
+PAPER_GRAPH_SIZES = PAPER.parent / "graph_sizes.json"  # the appendix's table
 LABELS = {"0.25m_2deg": "0.25 m, 2°", "0.5m_5deg": "0.5 m, 5°", "5m_10deg": "5 m, 10°"}
 
 
@@ -98,11 +97,14 @@ def markdown(records, methods=None, paper=None, setting="synthetic"):
     per_image = ""
     if images and all(images):  # results of runs before 2026-12-18 do not carry it
         n = np.mean(images)
+        graph_sizes = json.loads(PAPER_GRAPH_SIZES.read_text())
+        v_m = graph_sizes["columns"].index("V_m")
+        paper_images = float(np.mean([row[v_m] for row in graph_sizes["rows"]]))
         per_image = (
             f" Per map image ({n:,.0f} map images per test slice) that is "
             + " / ".join(f"{a / n:.1f}" for a in at)
-            + f" kpts; the paper's {' / '.join(f'{p / PAPER_MAP_IMAGES:.0f}' for p in paper['sizes_kpts'])}"
-            f" over the mean of {PAPER_MAP_IMAGES:,.0f} map images of its test slices (its appendix)."
+            + f" kpts; the paper's {' / '.join(f'{p / paper_images:.0f}' for p in paper['sizes_kpts'])}"
+            f" over the mean of {paper_images:,.0f} map images of its test slices (its appendix)."
         )
     lines = [
         "# Table 1, measured",
