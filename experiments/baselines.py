@@ -39,10 +39,10 @@ def stage(name, out, fn, timings):
     return True
 
 
-def prepare_slice(out, slice_dir, name, held_out, timings, n_labels=500, cameras=CAMERAS, label_solver="cbc"):
+def prepare_slice(out, slice_dir, name, held_out, timings, n_labels=500, cameras=CAMERAS, label_ilp=None):
     """Localized query sets, the graph with them, and the labels of one slice (K-Cover on the
-    training queries, by ``label_solver`` with its default time limit; none when ``n_labels`` is
-    0: the baselines do not need them); returns the graph."""
+    training queries, solved as ``label_ilp`` says: the study's solver and time limit; none when
+    ``n_labels`` is 0: the baselines do not need them); returns the graph."""
     loc = out / "localized" / name
     pairs = slice_dir / "pairs_query_map.txt"
     for split, cam in (("train", cameras[0]), (held_out, cameras[1])):
@@ -64,7 +64,7 @@ def prepare_slice(out, slice_dir, name, held_out, timings, n_labels=500, cameras
     )
     if n_labels and not (gdir / "labels_train.npz").exists():
         t = time.perf_counter()
-        labels.main(gdir, "train", n_labels, kcover.KCoverConfig(solver=label_solver))
+        labels.main(gdir, "train", n_labels, label_ilp or kcover.KCoverConfig())
         timings[f"label {name}"] = round(time.perf_counter() - t, 1)
     return gdir
 
@@ -225,7 +225,7 @@ def run(out, world, slices, methods, budgets, seeds, conf=None, timings=None, va
     timings = {} if timings is None else timings
     for name in slices:
         held_out = "val" if name == val_slice else "test"
-        gdir = prepare_slice(out, world / name, name, held_out, timings, cameras=cameras, label_solver=conf.solver)
+        gdir = prepare_slice(out, world / name, name, held_out, timings, cameras=cameras, label_ilp=conf)
         if held_out == "test":
             evaluate_slice(out, world / name, name, gdir, methods, budgets, seeds, conf, timings, cameras[1])
     shutil.rmtree(out / "tmp", ignore_errors=True)

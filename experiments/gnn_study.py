@@ -19,7 +19,11 @@ from baselines import CAMERAS, sparsify_evaluate, stage
 
 from dglmapsparse import config, evaluate, score, select_points, sparsify, train
 
-METHODS = tuple(train.METHODS)
+# gat-sum trained with the paper's own settings (TrainConfig's defaults: one image per step, 20
+# epochs, L = L_BCE + L_KC), its own row beside the study's gat-sum; only the validation budget is
+# the study's (the paper does not say at what size it validates).
+PAPER_SETTINGS = {"gat-sum-paper": "gat-sum"}
+METHODS = tuple(train.METHODS) + tuple(PAPER_SETTINGS)
 
 # What the study changes from the paper's TrainConfig, and why (docs/gnn.md):
 # - 128 images per step and 10 epochs: an epoch of one-image steps takes 35 s on a small world
@@ -30,10 +34,26 @@ METHODS = tuple(train.METHODS)
 #   the labels are not learnt (L_BCE stays above the base rate's 0.22) and validation recall at
 #   500 points is 0.23-0.30; at 0.01 0.46, at 0.001 0.62 (mean of the three thresholds).
 STUDY_CONFIG = {"epochs": 10, "images_per_step": 128, "loss": {"kc_weight": 0.001}}
+# Per preset, where it is not STUDY_CONFIG; chosen on the validation slice (docs/gnn.md#dense).
+# - dense: validation at 1,000 points (≈ 10⁴ kpts, the smallest Table 1 size there; 500 would be
+#   7 kpts per map image).
+STUDY_CONFIGS = {"dense": {"epochs": 10, "images_per_step": 128, "val_budget": 1000, "loss": {"kc_weight": 0.001}}}
 
 
-def study_config(method, overrides=None):
-    conf = config.override(train.method_config(method), STUDY_CONFIG, "gnn_study.STUDY_CONFIG")
+def preset_config(preset=None):
+    """The study's TrainConfig changes on ``preset`` (STUDY_CONFIG unless STUDY_CONFIGS names it)."""
+    return STUDY_CONFIGS.get(preset, STUDY_CONFIG)
+
+
+def study_config(method, overrides=None, preset=None):
+    """``method``'s TrainConfig in the study on ``preset``: the preset's study settings, or for
+    the paper's-settings rows the paper's own with the study's validation budget; then ``overrides``."""
+    study = preset_config(preset)
+    if method in PAPER_SETTINGS:
+        conf = train.method_config(PAPER_SETTINGS[method])
+        conf = config.override(conf, {k: v for k, v in study.items() if k == "val_budget"}, "the study's val_budget")
+    else:
+        conf = config.override(train.method_config(method), study, f"the study's settings ({preset or 'default'})")
     return config.override(conf, overrides or {}, "--train-config")
 
 
@@ -46,7 +66,7 @@ def validation(out, world, slices, val_slice=None, cameras=CAMERAS):
                             str(s / "pairs_query_map.txt"), sensors)  # fmt: skip
 
 
-def train_method(out, world, slices, method, seed, overrides, timings, val_slice=None, cameras=CAMERAS):
+def train_method(out, world, slices, method, seed, overrides, timings, val_slice=None, cameras=CAMERAS, preset=None):
     """best.pt of ``method`` trained with ``seed`` (reused when finished, resumed when not)."""
     folder = out / "train" / f"{method}-s{seed}"
     done = folder / "done.json"
@@ -56,7 +76,7 @@ def train_method(out, world, slices, method, seed, overrides, timings, val_slice
     print(f"[train {method} seed {seed}] ...", flush=True)
     t = time.perf_counter()
     graphs = [out / "graphs" / name for name in slices]
-    conf = study_config(method, overrides)
+    conf = study_config(method, overrides, preset)
     _, best = train.main(
         graphs, folder, validation(out, world, slices, val_slice, cameras), conf, seed, resume=True, progress=False
     )
@@ -81,13 +101,13 @@ def evaluate_method(out, slice_dir, name, method, seed, checkpoint, budgets, tim
 
 
 def run(out: Path, world: Path, slices, methods, budgets, seeds, overrides=None, timings=None, val_slice=None,
-        cameras=CAMERAS):  # fmt: skip
-    """Every GNN method × seed: train once, then evaluate on each test slice."""
+        cameras=CAMERAS, preset=None):  # fmt: skip
+    """Every GNN method × seed: train once (with ``preset``'s study settings), then evaluate on each test slice."""
     timings = {} if timings is None else timings
     test = [name for name in slices if name != val_slice]
     for method in methods:
         for seed in seeds:
-            checkpoint = train_method(out, world, slices, method, seed, overrides, timings, val_slice, cameras)
+            checkpoint = train_method(out, world, slices, method, seed, overrides, timings, val_slice, cameras, preset)
             for name in test:
                 evaluate_method(out, world / name, name, method, seed, checkpoint, budgets, timings, cameras[1])
     shutil.rmtree(out / "tmp", ignore_errors=True)

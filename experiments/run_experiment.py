@@ -1,7 +1,7 @@
 """Experiment driver: chains the pipeline stages and writes a report into a run folder.
 
     run_experiment.sh [synthetic] [--preset small] [--world-seed 0] [--world-config FILE.json]
-                      [--seeds 0,1,2] [--methods random,ilp-map,ilp-query,gat-sum | all] [--table1]
+                      [--seeds 0,1,2] [--methods random,ilp-map,ilp-query,gat-sum | all[,gat-sum-paper]] [--table1]
                       [--budgets N,N,...] [--train-config FILE.json] [--ilp-time-limit 60]
                       [--ilp-solver cbc|highs|lp-round] [--out DIR] [--quick]
     run_experiment.sh samples                  the bundled kapture samples through the real pipelines
@@ -12,7 +12,8 @@ of every slice: train; camera 1 of slice 0: val; of the others: test), localizes
 and held-out queries on each full map, builds each slice's graph with them and the K-Cover
 labels, then runs the baselines (``baselines.py``: select → sparsify → evaluate over budgets and
 seeds) and the GNN methods (``gnn_study.py``: train per seed → score → select → sparsify →
-evaluate; any of gat-sum, gat-mean, graphconv, sage, gat-sum-bce-only, gat-sum-kc-only) and writes
+evaluate; any of gat-sum, gat-mean, graphconv, sage, gat-sum-bce-only, gat-sum-kc-only, and
+gat-sum-paper: gat-sum trained with the paper's own settings) and writes
 ``results.json``, ``table1.md`` (``table1.py``), the paper's figures (``figures.py``),
 ``recall_vs_kpts.png`` and ``report.md``. Extended CMU Seasons slices are first checked (all
 missing inputs listed, with how to get them, before any work), split into map and query sessions,
@@ -51,6 +52,7 @@ ROOT = Path(__file__).resolve().parents[1]
 BASELINES = ("random", "ilp-map", "ilp-query")
 METHODS = BASELINES + gnn_study.METHODS
 DEFAULT_METHODS = BASELINES + ("gat-sum",)
+ALL = tuple(m for m in METHODS if m not in gnn_study.PAPER_SETTINGS)
 # Each preset's budgets reach down to the smallest Table 1 size (3 × 10⁴ of 2.8 × 10⁶ kpts) for every method.
 BUDGETS = {
     "tiny": [5, 20, 100, 300],
@@ -66,14 +68,14 @@ ILP_SOLVERS = {"paper": "lp-round"}
 
 
 def study(out, world, slices, methods, budgets, seeds, train_overrides, ilp, timings, val_slice,
-          cameras=baselines.CAMERAS):  # fmt: skip
-    """Every method on the prepared slices, then results.json, Table 1, the figures: the report's
-    lines about the methods."""
+          cameras=baselines.CAMERAS, preset=None):  # fmt: skip
+    """Every method on the prepared slices (the GNN with ``preset``'s study settings), then
+    results.json, Table 1, the figures: the report's lines about the methods."""
     base = [m for m in methods if m in BASELINES]
     gnn = [m for m in methods if m in gnn_study.METHODS]
     baselines.run(out, world, slices, base, budgets, seeds, ilp, timings, val_slice, cameras)
     if gnn:
-        gnn_study.run(out, world, slices, gnn, budgets, seeds, train_overrides, timings, val_slice, cameras)
+        gnn_study.run(out, world, slices, gnn, budgets, seeds, train_overrides, timings, val_slice, cameras, preset)
     records = baselines.collect(out)
     baselines.plot(records, out / "recall_vs_kpts.png")
     test = sorted({r["slice"] for r in records})
@@ -94,7 +96,7 @@ def study(out, world, slices, methods, budgets, seeds, train_overrides, ilp, tim
         "",
     ]
     if gnn:
-        report += gnn_section(out, gnn, seeds, test, records)
+        report += gnn_section(out, gnn, seeds, test, records, preset)
     report += figures.main(out, world)
     return records, report
 
@@ -138,7 +140,7 @@ def synthetic_run(
     val_slice = baselines.validation_slice(slices)
     ilp = ilp or kcover.KCoverConfig(time_limit=60.0)
     records, methods_report = study(
-        out, world, slices, methods, budgets, seeds, train_overrides, ilp, timings, val_slice
+        out, world, slices, methods, budgets, seeds, train_overrides, ilp, timings, val_slice, preset=preset
     )
     report = [f"# dglmapsparse: synthetic benchmark, preset {preset}, world seed {world_seed}", ""]
     report += [
@@ -221,13 +223,15 @@ def cmu_run(out: Path, data: Path, slices, methods, budgets, seeds, train_overri
     write_report(out, report + stage_times(timings, t_start))
 
 
-def gnn_section(out, gnn, seeds, test, records):
+def gnn_section(out, gnn, seeds, test, records, preset=None):
     keys = list(evaluate.THRESHOLDS)
+    paper = [m for m in gnn if m in gnn_study.PAPER_SETTINGS]
     lines = [
         "## The GNN",
         "",
-        f"Trained as `experiments/gnn_study.py` sets it up (`STUDY_CONFIG` = `{gnn_study.STUDY_CONFIG}`),"
-        " validated each epoch on the validation queries, the best epoch kept:",
+        f"Trained as `experiments/gnn_study.py` sets it up (the study's settings: `{gnn_study.preset_config(preset)}`"
+        + (f"; {', '.join(paper)}: the paper's, TrainConfig's defaults" if paper else "")
+        + "), validated each epoch on the validation queries, the best epoch kept:",
         "",
         *gnn_study.training_table(out, gnn, seeds),
         "",
@@ -286,9 +290,13 @@ def budget_list(text):
 
 
 def method_list(text):
-    if text == "all":
-        return list(METHODS)
-    methods = [m for m in text.split(",") if m]
+    """Comma-separated methods; ``all`` stands for Table 1's rows and gat-mean (every method but the
+    paper's-settings rows, which train for hours on a dense world: name them to add them)."""
+    methods = []
+    for m in text.split(","):
+        for name in ALL if m == "all" else [m] if m else []:
+            if name not in methods:
+                methods.append(name)
     unknown = sorted(set(methods) - set(METHODS))
     if unknown or not methods:
         raise argparse.ArgumentTypeError(f"unknown method(s) {unknown}; choose from {','.join(METHODS)}")
@@ -304,8 +312,8 @@ def main(argv=None):
     parser.add_argument("--world-seed", type=int, default=0)
     parser.add_argument("--seeds", type=int_list, help="selection and training seeds (default 0,1,2; --quick 0)")
     parser.add_argument(
-        "--methods", type=method_list, help=f"comma-separated, or 'all' (Table 1's rows; --quick's default); default"
-        f" {','.join(DEFAULT_METHODS)}"
+        "--methods", type=method_list, help="comma-separated; 'all': Table 1's rows and gat-mean (--quick's"
+        f" default), e.g. all,gat-sum-paper; default {','.join(DEFAULT_METHODS)}"
     )  # fmt: skip
     parser.add_argument("--table1", action="store_true", help="every row of the paper's Table 1: --methods all")
     parser.add_argument("--budgets", type=budget_list, help="points to keep (default: per preset)")
@@ -334,14 +342,14 @@ def main(argv=None):
         out = (args.out or ROOT / "runs" / "samples").absolute()
         with locked_run(out):
             return samples.main(out)
-    methods = list(METHODS) if args.table1 else args.methods or (list(METHODS) if args.quick else list(DEFAULT_METHODS))
+    methods = list(ALL) if args.table1 else args.methods or (list(ALL) if args.quick else list(DEFAULT_METHODS))
     seeds = args.seeds or ([0] if args.quick else [0, 1, 2])
     preset = "tiny" if args.quick else args.preset
     try:
         overrides = config.read_json(args.train_config) if args.train_config else None
         for m in methods:
             if m in gnn_study.METHODS:
-                gnn_study.study_config(m, overrides)
+                gnn_study.study_config(m, overrides, preset)
         if is_cmu:
             slices = sorted(set(datasets), key=lambda s: int(s[5:]))
             conf = cmu.CMUConfig(local_features=args.local_features, global_features=args.global_features)

@@ -60,7 +60,7 @@ def study(out, preset, seed, budgets, ilp_budgets, config=None, selection_seeds=
     for name in slices:
         held_out = "val" if name == val_slice else "test"
         labels = 500 if gnn else 0  # the GNN's training labels; the baselines need none
-        gdir = baselines.prepare_slice(out, world / name, name, held_out, timings, labels, label_solver=conf.solver)
+        gdir = baselines.prepare_slice(out, world / name, name, held_out, timings, labels, label_ilp=conf)
         if held_out == "test":
             sl = world / name
             baselines.evaluate_slice(out, sl, name, gdir, ["random"], budgets, selection_seeds, conf, timings)

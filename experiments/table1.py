@@ -30,11 +30,15 @@ ROWS = {  # results.json method name: the paper's row label
     "graphconv": "GraphConv",
     "sage": "SAGEConv",
     "gat-sum": "GATConv",
+    "gat-sum-paper": "GATConv, the paper's training settings",
     "gat-sum-bce-only": "GATConv (L_BCE only)",
     "gat-sum-kc-only": "GATConv (L_KC only)",
     "gat-mean": "GATConv, mean of heads (appendix)",
     "ilp-query": "ILP(query)",
 }
+# Rows measured against another row of the paper's table: gat-sum trained with the paper's own
+# settings is the paper's GATConv row as much as the study's gat-sum is.
+PAPER_ROW = {"gat-sum-paper": "gat-sum"}
 KEYS = tuple(evaluate.THRESHOLDS)
 PAPER_GRAPH_SIZES = PAPER.parent / "graph_sizes.json"  # the appendix's table
 LABELS = {"0.25m_2deg": "0.25 m, 2°", "0.5m_5deg": "0.5 m, 5°", "5m_10deg": "5 m, 10°"}
@@ -153,7 +157,7 @@ def differences(got, paper, present):
     are the same fractions of each full map, not the same #kpts."""
     lines = _header(paper["sizes_kpts"], lambda x: f"{x / 1e4:g} × 10⁴")
     for m in present:
-        row = paper["rows"].get(m)
+        row = paper["rows"].get(PAPER_ROW.get(m, m))
         if row is None:
             continue
         cells = []
@@ -258,9 +262,9 @@ def comparison(got, paper, present):
 
 # Where the benchmark differs from the paper's, whatever the numbers (docs/synthetic-world.md).
 TRAINING = (
-    "the GNN rows are trained as experiments/gnn_study.py's STUDY_CONFIG says (batched steps, fewer epochs, L_KC"
-    " weighted), not with the paper's one image per step for 20 epochs, and recall comes from this package's fast"
-    " localizer (pycolmap's RANSAC)."
+    "the GNN rows are trained as experiments/gnn_study.py's study settings say (batched steps, fewer epochs, L_KC"
+    " weighted), not with the paper's one image per step for 20 epochs (but the row of the paper's training"
+    " settings, where there is one), and recall comes from this package's fast localizer (pycolmap's RANSAC)."
 )
 SETTING = {
     "synthetic": (
@@ -301,7 +305,7 @@ def paragraphs(got, paper, present, at, setting="synthetic"):
         spread = [got[k][m][1] for k in KEYS]
         if got[k0][m][2] > 1:
             text += f"; the largest spread over seeds {np.nanmax(spread):.3f}"
-        row = paper["rows"].get(m)
+        row = paper["rows"].get(PAPER_ROW.get(m, m))
         known = [(k, 0, row[k][0]) for k in KEYS if row and row[k][0] is not None]  # the smallest size
         if known:
             text += ". The paper: " + ", ".join(

@@ -97,3 +97,14 @@ def test_the_paper_table_in_table1_md_has_no_missing_cell(row):
     title = next(x for x in lines if x.startswith("# Table 1 of the paper"))
     line = next(x for x in section(lines, title) if x.startswith(f"| {table1.ROWS[row]} |"))
     assert "–" not in line and len(line.split("|")[2:-1]) == 12
+
+
+def test_the_papers_settings_row_is_set_beside_the_papers_gatconv_row(paper_numbers):
+    rows = paper_numbers["table1"]["rows"]
+    paper_settings = {k: [v - 0.02 for v in rows["gat-sum"][k]] for k in KEYS}
+    lines, _, _ = table1.markdown(records_from({**rows, "gat-sum-paper": paper_settings}))
+    diffs = section(lines, "# Measured − the paper, per cell")
+    row = next(x for x in diffs if x.startswith(f"| {table1.ROWS['gat-sum-paper']} |"))
+    assert [c.strip() for c in row.split("|")[2:-1]] == ["-0.020"] * 12
+    measured = section(lines, "# Table 1, measured")
+    assert sum(x.startswith(f"| {table1.ROWS['gat-sum-paper']} |") for x in measured) == 1
