@@ -71,6 +71,21 @@ def gnn_points(scores, n_desired, seed, threshold=GNN_THRESHOLD):
     return np.sort(np.r_[high, rng.choice(low, n_desired - len(high), replace=False)])
 
 
+def points_for_kpts(scores, n_obs, kpts, seed, threshold=GNN_THRESHOLD):
+    """The most points the paper's rule can keep (``gnn_points`` with ``seed``) holding at most
+    ``kpts`` observations (``n_obs`` per point): a selection sized like Table 1's, by #kpts.
+    A bisection: the rule's selections of n points are not prefixes of one order."""
+    n_obs = np.asarray(n_obs)
+    lo, hi = 1, len(scores)
+    while lo < hi:
+        mid = (lo + hi + 1) // 2
+        if n_obs[gnn_points(scores, mid, seed, threshold)].sum() <= kpts:
+            lo = mid
+        else:
+            hi = mid - 1
+    return lo
+
+
 def gnn_selection(scores, n_desired, seed, threshold=GNN_THRESHOLD):
     points = gnn_points(scores, n_desired, seed, threshold)
     info = dict(threshold=threshold, n_above=int((scores > threshold).sum()))

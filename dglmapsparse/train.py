@@ -60,6 +60,9 @@ class TrainConfig:
     weight_decay: float = 0.01  # torch's AdamW default (the paper gives none)
     images_per_step: int = 1  # paper: one image per step
     val_budget: int = 500  # points kept on the validation map
+    # > 0: keep instead as many points as fit this fraction of the validation map's kpts (its
+    # observations): epochs compared at equal map size, as Table 1 compares methods
+    val_kpts_fraction: float = 0.0
     val_threshold: str = "mean"  # a recall key of evaluate.THRESHOLDS, or "mean" of the three
     model: ModelConfig = field(default_factory=ModelConfig)
     loss: LossConfig = field(default_factory=LossConfig)
@@ -132,14 +135,18 @@ class Validation:
     sensors: Optional[List[str]] = None
 
 
-def validate(model, inputs, val: Validation, conf: TrainConfig, seed):
-    """Recall of the validation queries on the validation map sparsified by the model's scores."""
+def validate(model, inputs, val: Validation, conf: TrainConfig, seed, n_obs=None):
+    """Recall of the validation queries on the validation map sparsified by the model's scores
+    (``n_obs``: observations per point, for ``val_kpts_fraction``)."""
     from . import evaluate, sparsify
     from .score import score_inputs
-    from .select_points import gnn_selection
+    from .select_points import gnn_selection, points_for_kpts
 
     scores = score_inputs(model, inputs)
-    sel = gnn_selection(scores, min(conf.val_budget, len(scores)), seed)
+    n = min(conf.val_budget, len(scores))
+    if conf.val_kpts_fraction > 0:
+        n = points_for_kpts(scores, n_obs, conf.val_kpts_fraction * n_obs.sum(), seed)
+    sel = gnn_selection(scores, n, seed)
     # the stages' own one-line reports would break the progress output
     with tempfile.TemporaryDirectory(prefix="dglmapsparse-val-") as tmp, contextlib.redirect_stdout(io.StringIO()):
         tmp = Path(tmp)
@@ -148,12 +155,13 @@ def validate(model, inputs, val: Validation, conf: TrainConfig, seed):
         rec = evaluate.main(tmp / "map", val.query, val.pairs, tmp / "eval", sensors=val.sensors)
     recall = dict(rec["recall"])
     recall["mean"] = float(np.mean(list(recall.values())))
-    return dict(recall=recall, n_kpts=rec["n_kpts"], n_above=int((scores > 0.1).sum()))
+    return dict(recall=recall, n_kpts=rec["n_kpts"], n_points=n, n_above=int((scores > 0.1).sum()))
 
 
 def _resumable(conf_dict):
-    """The config fields a resumed run must share with the interrupted one (all but epochs)."""
-    return {k: v for k, v in conf_dict.items() if k != "epochs"}
+    """The config fields a resumed run must share with the interrupted one (all but epochs; a field
+    newer than the checkpoint counts at its default)."""
+    return {k: v for k, v in {**asdict(TrainConfig()), **conf_dict}.items() if k != "epochs"}
 
 
 def _last_checkpoint(out):
@@ -169,6 +177,8 @@ def main(graphs, out, val: Validation, conf: Optional[TrainConfig] = None, seed=
     out = Path(out)
     if conf.epochs < 1 or conf.images_per_step < 1 or conf.val_budget < 1:
         raise InputError("--config", "epochs, images_per_step and val_budget must be at least 1")
+    if not 0 <= conf.val_kpts_fraction <= 1:
+        raise InputError("--config", f"val_kpts_fraction {conf.val_kpts_fraction}: give a fraction in [0, 1]")
     from .evaluate import THRESHOLDS
 
     if conf.val_threshold not in (*THRESHOLDS, "mean"):
@@ -180,6 +190,11 @@ def main(graphs, out, val: Validation, conf: Optional[TrainConfig] = None, seed=
             raise InputError(d.name, f"descriptors of another size than {slices[0].name}'s {in_width}")
     val_inputs = load_scoring_inputs(val.graph)
     _check_validation_map(val)
+    n_obs = None
+    if conf.val_kpts_fraction > 0:
+        from .select_points import map_visibility
+
+        n_obs = np.asarray(map_visibility(load_graph(val.graph)[0]).sum(axis=0)).ravel()
     model = build(in_width, conf.model, seed)
     opt = torch.optim.AdamW(model.parameters(), lr=conf.lr, betas=tuple(conf.betas), weight_decay=conf.weight_decay)
     with run_lock(out, "training folder"):  # two trainings into one folder would mix checkpoints
@@ -211,7 +226,7 @@ def main(graphs, out, val: Validation, conf: Optional[TrainConfig] = None, seed=
                 sums += [float(loss), float(l_bce), float(l_kc)]
                 bar.set_postfix(L=f"{float(loss):.3f}", bce=f"{float(l_bce):.3f}", kc=f"{float(l_kc):.2f}")
             train_s = time.perf_counter() - t0
-            v = validate(model, val_inputs, val, conf, seed)
+            v = validate(model, val_inputs, val, conf, seed, n_obs)
             mean = sums / len(batches)
             val_s = time.perf_counter() - t0 - train_s
             row = dict(epoch=epoch, loss=mean[0], bce=mean[1], kc=mean[2], train_seconds=round(train_s, 2),
@@ -226,7 +241,8 @@ def main(graphs, out, val: Validation, conf: Optional[TrainConfig] = None, seed=
             write_metrics(out, metrics, best)
             print(
                 f"epoch {epoch + 1}/{conf.epochs}: L {mean[0]:.4f} (bce {mean[1]:.4f}, kc {mean[2]:.3f}), "
-                f"val recall {' / '.join(f'{x:.3f}' for x in v['recall'].values())} at {v['n_kpts']} kpts, "
+                f"val recall {' / '.join(f'{x:.3f}' for x in v['recall'].values())} at {v['n_kpts']} kpts"
+                f" ({v['n_points']} points), "
                 f"{v['n_above']} points > 0.1, {train_s:.1f} s + {val_s:.1f} s"
             )
         return metrics, best

@@ -20,8 +20,8 @@ from baselines import CAMERAS, sparsify_evaluate, stage
 from dglmapsparse import config, evaluate, score, select_points, sparsify, train
 
 # gat-sum trained with the paper's own settings (TrainConfig's defaults: one image per step, 20
-# epochs, L = L_BCE + L_KC), its own row beside the study's gat-sum; only the validation budget is
-# the study's (the paper does not say at what size it validates).
+# epochs, L = L_BCE + L_KC), its own row beside the study's gat-sum; only how it validates is the
+# study's (the paper does not say at what map size it validates).
 PAPER_SETTINGS = {"gat-sum-paper": "gat-sum"}
 METHODS = tuple(train.METHODS) + tuple(PAPER_SETTINGS)
 
@@ -34,10 +34,16 @@ METHODS = tuple(train.METHODS) + tuple(PAPER_SETTINGS)
 #   the labels are not learnt (L_BCE stays above the base rate's 0.22) and validation recall at
 #   500 points is 0.23-0.30; at 0.01 0.46, at 0.001 0.62 (mean of the three thresholds).
 STUDY_CONFIG = {"epochs": 10, "images_per_step": 128, "loss": {"kc_weight": 0.001}}
-# Per preset, where it is not STUDY_CONFIG; chosen on the validation slice (docs/gnn.md#dense).
-# - dense: validation at 1,000 points (≈ 10⁴ kpts, the smallest Table 1 size there; 500 would be
-#   7 kpts per map image).
-STUDY_CONFIGS = {"dense": {"epochs": 10, "images_per_step": 128, "val_budget": 1000, "loss": {"kc_weight": 0.001}}}
+# Table 1's smallest size as a fraction of the full map (the paper's 3 × 10⁴ of 2.8 × 10⁶ kpts)
+SMALLEST_TABLE1_FRACTION = 3e4 / 2.8e6
+# Per preset, where it is not STUDY_CONFIG; chosen on the validation slice (docs/gnn.md):
+# - dense: validation at the smallest Table 1 size in kpts (≈ 22 per map image): 500 points
+#   would be 7, and a number of points is not a map size (epochs keep 3-20 kpts per point).
+STUDY_CONFIGS = {
+    "dense": {"epochs": 10, "images_per_step": 128, "val_kpts_fraction": SMALLEST_TABLE1_FRACTION,
+              "loss": {"kc_weight": 0.001}},  # fmt: skip
+}
+VALIDATION_FIELDS = ("val_budget", "val_kpts_fraction", "val_threshold")
 
 
 def preset_config(preset=None):
@@ -51,7 +57,9 @@ def study_config(method, overrides=None, preset=None):
     study = preset_config(preset)
     if method in PAPER_SETTINGS:
         conf = train.method_config(PAPER_SETTINGS[method])
-        conf = config.override(conf, {k: v for k, v in study.items() if k == "val_budget"}, "the study's val_budget")
+        conf = config.override(
+            conf, {k: v for k, v in study.items() if k in VALIDATION_FIELDS}, "the study's validation"
+        )
     else:
         conf = config.override(train.method_config(method), study, f"the study's settings ({preset or 'default'})")
     return config.override(conf, overrides or {}, "--train-config")

@@ -273,3 +273,24 @@ def test_train_score_select_sparsify_cli(trainable, val, synth_tiny, tmp_path):
     net = model.build(64, seed=0)
     with pytest.raises(InputError, match="64-D descriptors"):
         score.score_inputs(net, G.load_scoring_inputs(trainable))
+
+
+def test_validation_at_a_fraction_of_the_maps_kpts(trainable, val, tmp_path):
+    scores = np.random.default_rng(0).random(500)
+    n_obs = np.random.default_rng(1).integers(1, 20, 500)
+    for target in (10, 700, 3000):
+        n = select_points.points_for_kpts(scores, n_obs, target, seed=3)
+        assert n_obs[select_points.gnn_points(scores, n, 3)].sum() <= target
+        assert n == 500 or n_obs[select_points.gnn_points(scores, n + 1, 3)].sum() > target or n == 1
+
+    fraction = 0.2
+    g, _ = G.load_graph(trainable)
+    total = int(select_points.map_visibility(g).sum())
+    conf = quick_conf(epochs=1, val_kpts_fraction=fraction)
+    metrics, _ = train.main([trainable], tmp_path / "run", val, conf, seed=0, progress=False)
+    row = metrics[0]
+    # the sparsified validation map holds about the fraction of the map's observations, whatever val_budget says
+    assert row["val_n_points"] != conf.val_budget
+    assert 0.9 * fraction * total <= row["val_n_kpts"] <= fraction * total
+    with pytest.raises(InputError, match="val_kpts_fraction"):
+        train.main([trainable], tmp_path / "bad", val, quick_conf(val_kpts_fraction=2.0), seed=0, progress=False)

@@ -9,6 +9,7 @@ from conftest import ROOT
 sys.path.insert(0, str(ROOT / "experiments"))
 import gnn_study  # noqa: E402
 import run_experiment  # noqa: E402
+import table1  # noqa: E402
 
 from dglmapsparse.train import TrainConfig  # noqa: E402
 
@@ -19,17 +20,19 @@ def test_the_papers_settings_row_trains_with_the_papers_settings_and_the_studys_
     paper = asdict(TrainConfig())
     assert (paper["epochs"], paper["images_per_step"], paper["lr"]) == (20, 1, 1e-3)
     assert (paper["loss"]["k"], paper["loss"]["l1"], paper["loss"]["kc_weight"]) == (30, 0.01, 1.0)
-    val_budget = gnn_study.preset_config(preset).get("val_budget", paper["val_budget"])
-    assert conf == dict(paper, val_budget=val_budget)
+    validation = {k: v for k, v in gnn_study.preset_config(preset).items() if k in gnn_study.VALIDATION_FIELDS}
+    assert conf == dict(paper, **validation)
     # the study's own gat-sum row takes the preset's settings
     study = asdict(gnn_study.study_config("gat-sum", preset=preset))
     assert study["images_per_step"] == gnn_study.preset_config(preset)["images_per_step"] != 1
 
 
 def test_dense_validates_at_the_smallest_table1_size_small_keeps_its_settings():
-    assert asdict(gnn_study.study_config("gat-sum", preset="dense"))["val_budget"] == 1000
+    dense = asdict(gnn_study.study_config("gat-sum-paper", preset="dense"))
+    assert dense["val_kpts_fraction"] == pytest.approx(table1.read_paper()["sizes_kpts"][0] / 2.8e6)
     assert gnn_study.preset_config("small") is gnn_study.STUDY_CONFIG
-    assert asdict(gnn_study.study_config("gat-sum"))["val_budget"] == 500
+    small = asdict(gnn_study.study_config("gat-sum"))
+    assert (small["val_budget"], small["val_kpts_fraction"]) == (500, 0.0)
 
 
 def test_all_is_table1_and_gat_mean_and_the_papers_settings_row_is_named_to_be_added():
