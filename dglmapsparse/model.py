@@ -81,6 +81,15 @@ class MapSparsifier(nn.Module):
         f_knn = self.knn_features(blocks[1][KNN], f_desc)
         return torch.sigmoid(self.g3(f_knn)).squeeze(-1)
 
+    def forward_sums(self, knn_block, desc_sum):
+        """``forward`` from the kNN block alone, ``desc_sum``: its source points' sums of keypoint
+        descriptors (``scoring_inputs``). g1 sums its inputs and then applies one linear map, so
+        (Σ_k x_k) W + b is its output: the keypoints need not be sampled, gathered and summed again
+        at every step (``train``'s ``point_sums``), as ``score_points`` does for the whole map."""
+        f_desc = self.act(torch.addmm(self.g1.bias, desc_sum, self.g1.weight))
+        f_knn = self.knn_features(knn_block[KNN], f_desc)
+        return torch.sigmoid(self.g3(f_knn)).squeeze(-1)
+
 
 def blocks_input(g, blocks):
     """``input_features`` of blocks[0]'s source keypoints, the only input ``forward`` takes."""

@@ -21,6 +21,8 @@ from typing import Dict, List, Optional
 from .schema import KNN, REV_CONTAINING, REV_VISIBILITY, VISIBILITY
 
 HOPS = (VISIBILITY, KNN, REV_VISIBILITY, REV_CONTAINING)  # input layer first, as DGL wants
+# the last three: what remains to sample when g1's sums over keypoints are taken once per map
+POINT_HOPS = HOPS[1:]
 
 
 @dataclass
@@ -46,13 +48,14 @@ def sample_blocks(sampler, g, seeds, seed=0):
         dgl.utils.set_num_threads(threads)
 
 
-def image_sampler(g, conf: Optional[SamplerConfig] = None):
-    """A MultiLayerNeighborSampler that walks only the hop's edge type at each layer."""
+def image_sampler(g, conf: Optional[SamplerConfig] = None, hops=HOPS):
+    """A MultiLayerNeighborSampler that walks only the hop's edge type at each layer (``hops``:
+    ``HOPS``, or ``POINT_HOPS``, whose first block is the kNN block)."""
     import dgl
 
     conf = conf or SamplerConfig()
     layers = []
-    for hop in HOPS:
+    for hop in hops:
         # Every canonical type needs an entry; 0 switches the others off for this hop.
         layer = {et: 0 for et in g.canonical_etypes}
         layer[hop] = conf.fanouts.get(hop[1], -1)
@@ -164,6 +167,7 @@ def run(args):
 __all__ = [
     "HOPS",
     "ImageSubgraph",
+    "POINT_HOPS",
     "SamplerConfig",
     "full_blocks",
     "image_loader",

@@ -1,7 +1,8 @@
 """Train the GNN (paper Sec. 3.3-3.4 and 4): sampled image subgraphs, L_BCE + L_KC, AdamW.
 
 Each step takes ``images_per_step`` map images of one slice (the paper: one), samples their
-four-hop subgraphs (``sampler.image_sampler``), scores the points they observe and minimises
+four-hop subgraphs (``sampler.image_sampler``; with ``point_sums`` the last three hops, g1 taking
+each point's descriptor sum saved with the graph), scores the points they observe and minimises
 L_BCE on those of the training area (the slice's K-Cover labels, ``labels_train.npz``) plus L_KC
 on the images (every map image, training and test areas). An epoch visits every map image of every
 training graph once, in a seeded order. After each epoch the validation slice is scored whole,
@@ -13,7 +14,7 @@ metrics so far), ``best.pt``, ``metrics.json`` and ``training.png``. ``--resume`
 the last checkpoint to the same weights an uninterrupted run reaches: nothing random is drawn
 outside the per-epoch seeded image order and the initial weights.
 
-May import: checkpoint, config, evaluate, graph, io_utils, kapture_io, labels, losses, model, sampler, score,
+May import: checkpoint, config, evaluate, graph, io_utils, kapture_io, labels, losses, model, sampler, schema, score,
 select_points, sparsify.
 """
 
@@ -64,6 +65,10 @@ class TrainConfig:
     # observations): epochs compared at equal map size, as Table 1 compares methods
     val_kpts_fraction: float = 0.0
     val_threshold: str = "mean"  # a recall key of evaluate.THRESHOLDS, or "mean" of the three
+    # True: g1 from each point's sum of keypoint descriptors, taken once per map (model.forward_sums),
+    # not from the sampled keypoints at every step: the same equations, 1.5x quicker steps on `dense`
+    # (experiments/bench_training.py, docs/gnn.md)
+    point_sums: bool = False
     model: ModelConfig = field(default_factory=ModelConfig)
     loss: LossConfig = field(default_factory=LossConfig)
 
@@ -84,22 +89,33 @@ class SliceData:
     label: torch.Tensor
     area: torch.Tensor
     sampler: object
+    point_sampler: object  # the three hops after g1's, for ``point_sums``
+    desc_sum: Optional[torch.Tensor] = None  # scoring_inputs' desc_sum, read when a step needs it
 
     @classmethod
     def from_graph(cls, name, g, label):
-        from .sampler import image_sampler
+        from .sampler import POINT_HOPS, image_sampler
         from .select_points import map_visibility
 
         visibility = map_visibility(g)
         area = training_area(visibility, g.nodes["image"].data["split"].numpy())
-        return cls(name, g, visibility, label, area, image_sampler(g))
+        return cls(name, g, visibility, label, area, image_sampler(g), image_sampler(g, hops=POINT_HOPS))
+
+    def point_desc_sum(self):
+        if self.desc_sum is None:
+            from .schema import scoring_inputs
+
+            self.desc_sum = scoring_inputs(self.g)["desc_sum"]
+        return self.desc_sum
 
     @classmethod
     def load(cls, graph_dir):
         g, _ = load_graph(graph_dir)
         if not (g.nodes["image"].data["split"] == 0).any():
             raise InputError(graph_dir, "no map image is in the training split: build it with --split CAMERA=train")
-        return cls.from_graph(str(graph_dir), g, torch.from_numpy(load_labels(graph_dir).astype(np.float32)))
+        data = cls.from_graph(str(graph_dir), g, torch.from_numpy(load_labels(graph_dir).astype(np.float32)))
+        data.desc_sum = load_scoring_inputs(graph_dir)["desc_sum"]
+        return data
 
 
 def step_loss(model, data: SliceData, images, conf: TrainConfig, sample_seed=0):
@@ -107,10 +123,17 @@ def step_loss(model, data: SliceData, images, conf: TrainConfig, sample_seed=0):
     from .sampler import sample_blocks
 
     seeds = {"image": torch.as_tensor(images, dtype=data.g.idtype)}
-    blocks = sample_blocks(data.sampler, data.g, seeds, sample_seed)
-    blocks = blocks[:2]  # g1 and g2; the last two hops only reach the seed images
-    s = model(blocks, blocks_input(data.g, blocks))
-    points = scored_points(blocks).numpy()
+    if conf.point_sums:
+        import dgl
+
+        knn_block = sample_blocks(data.point_sampler, data.g, seeds, sample_seed)[0]
+        s = model.forward_sums(knn_block, data.point_desc_sum()[knn_block.srcnodes["point"].data[dgl.NID]])
+        points = knn_block.dstnodes["point"].data[dgl.NID].numpy()
+    else:
+        blocks = sample_blocks(data.sampler, data.g, seeds, sample_seed)
+        blocks = blocks[:2]  # g1 and g2; the last two hops only reach the seed images
+        s = model(blocks, blocks_input(data.g, blocks))
+        points = scored_points(blocks).numpy()
     phi = to_torch_sparse(data.images_points[np.asarray(images)][:, points])
     return total_loss(s, data.label[points], data.area[points], phi, conf.loss)
 

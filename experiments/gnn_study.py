@@ -20,8 +20,8 @@ from baselines import CAMERAS, sparsify_evaluate, stage
 from dglmapsparse import config, evaluate, score, select_points, sparsify, train
 
 # gat-sum trained with the paper's own settings (TrainConfig's defaults: one image per step, 20
-# epochs, L = L_BCE + L_KC), its own row beside the study's gat-sum; only how it validates is the
-# study's (the paper does not say at what map size it validates).
+# epochs, L = L_BCE + L_KC), its own row beside the study's gat-sum; only how it validates (the
+# paper does not say at what map size) and how it computes (RUN_FIELDS) are the study's.
 PAPER_SETTINGS = {"gat-sum-paper": "gat-sum"}
 METHODS = tuple(train.METHODS) + tuple(PAPER_SETTINGS)
 
@@ -39,11 +39,13 @@ SMALLEST_TABLE1_FRACTION = 3e4 / 2.8e6
 # Per preset, where it is not STUDY_CONFIG; chosen on the validation slice (docs/gnn.md):
 # - dense: validation at the smallest Table 1 size in kpts (≈ 22 per map image): 500 points
 #   would be 7, and a number of points is not a map size (epochs keep 3-20 kpts per point).
+# - dense: g1 from the points' descriptor sums (point_sums: the same equations, quicker steps).
 STUDY_CONFIGS = {
     "dense": {"epochs": 10, "images_per_step": 128, "val_kpts_fraction": SMALLEST_TABLE1_FRACTION,
-              "loss": {"kc_weight": 0.001}},  # fmt: skip
+              "point_sums": True, "loss": {"kc_weight": 0.001}},  # fmt: skip
 }
-VALIDATION_FIELDS = ("val_budget", "val_kpts_fraction", "val_threshold")
+# how the study validates and computes, not what the model learns: the paper's-settings rows take these too
+RUN_FIELDS = ("val_budget", "val_kpts_fraction", "val_threshold", "point_sums")
 
 
 def preset_config(preset=None):
@@ -53,13 +55,11 @@ def preset_config(preset=None):
 
 def study_config(method, overrides=None, preset=None):
     """``method``'s TrainConfig in the study on ``preset``: the preset's study settings, or for
-    the paper's-settings rows the paper's own with the study's validation budget; then ``overrides``."""
+    the paper's-settings rows the paper's own with the study's ``RUN_FIELDS``; then ``overrides``."""
     study = preset_config(preset)
     if method in PAPER_SETTINGS:
         conf = train.method_config(PAPER_SETTINGS[method])
-        conf = config.override(
-            conf, {k: v for k, v in study.items() if k in VALIDATION_FIELDS}, "the study's validation"
-        )
+        conf = config.override(conf, {k: v for k, v in study.items() if k in RUN_FIELDS}, "the study's validation")
     else:
         conf = config.override(train.method_config(method), study, f"the study's settings ({preset or 'default'})")
     return config.override(conf, overrides or {}, "--train-config")

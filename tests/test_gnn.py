@@ -57,6 +57,27 @@ def test_gradients_reach_every_layer(trainable, kind):
         assert p.grad is not None and float(p.grad.abs().sum()) > 0, name
 
 
+@pytest.mark.parametrize("kind", model.G2_KINDS)
+def test_steps_from_point_sums_equal_steps_from_keypoints(trainable, kind):
+    # g1 sums then maps linearly: its sum taken once per map gives a step the same losses and
+    # gradients as the sampled keypoints do, for every g2
+    data = train.SliceData.load(trainable)
+    images = np.arange(0, data.g.num_nodes("image"), 3)
+    grads = []
+    for point_sums in (False, True):
+        conf = quick_conf(model={"g2": kind}, point_sums=point_sums)
+        net = model.build(128, conf.model, seed=1)
+        loss, l_bce, l_kc = train.step_loss(net, data, images, conf)
+        loss.backward()
+        grads.append(([float(loss), float(l_bce), float(l_kc)], [p.grad.clone() for p in net.parameters()]))
+    (l_keypoints, g_keypoints), (l_sums, g_sums) = grads
+    np.testing.assert_allclose(l_sums, l_keypoints, rtol=1e-5)
+    assert len(g_sums) == len(g_keypoints) >= 6
+    for a, b in zip(g_sums, g_keypoints):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6)
+        assert float(a.abs().sum()) > 0
+
+
 def test_knn_table_in_any_edge_order(trainable):
     import dgl
 

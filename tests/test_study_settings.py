@@ -20,7 +20,7 @@ def test_the_papers_settings_row_trains_with_the_papers_settings_and_the_studys_
     paper = asdict(TrainConfig())
     assert (paper["epochs"], paper["images_per_step"], paper["lr"]) == (20, 1, 1e-3)
     assert (paper["loss"]["k"], paper["loss"]["l1"], paper["loss"]["kc_weight"]) == (30, 0.01, 1.0)
-    validation = {k: v for k, v in gnn_study.preset_config(preset).items() if k in gnn_study.VALIDATION_FIELDS}
+    validation = {k: v for k, v in gnn_study.preset_config(preset).items() if k in gnn_study.RUN_FIELDS}
     assert conf == dict(paper, **validation)
     # the study's own gat-sum row takes the preset's settings
     study = asdict(gnn_study.study_config("gat-sum", preset=preset))
