@@ -37,12 +37,15 @@ STUDY_CONFIG = {"epochs": 10, "images_per_step": 128, "loss": {"kc_weight": 0.00
 # Table 1's smallest size as a fraction of the full map (the paper's 3 × 10⁴ of 2.8 × 10⁶ kpts)
 SMALLEST_TABLE1_FRACTION = 3e4 / 2.8e6
 # Per preset, where it is not STUDY_CONFIG; chosen on the validation slice (docs/gnn.md):
-# - dense: validation at the smallest Table 1 size in kpts (≈ 22 per map image): 500 points
-#   would be 7, and a number of points is not a map size (epochs keep 3-20 kpts per point).
-# - dense: g1 from the points' descriptor sums (point_sums: the same equations, quicker steps).
+# - dense: the paper's own settings. STUDY_CONFIG fails there (128-image steps with L_KC at 0.001
+#   or 1 rank one-session cars first and validate at or below a random selection of the same
+#   size); one-image steps with L_KC at 1 validate at 0.744 (best of 20 epochs, world seed 0),
+#   at 0.01 at 0.697 after one epoch (the paper's: 0.676 there). Validation at the smallest
+#   Table 1 size in kpts (≈ 22 per map image): 500 points would be 7, and a number of points is
+#   not a map size (epochs keep 3-20 kpts per point); g1 from the points' descriptor sums
+#   (point_sums: the same equations, quicker steps).
 STUDY_CONFIGS = {
-    "dense": {"epochs": 10, "images_per_step": 128, "val_kpts_fraction": SMALLEST_TABLE1_FRACTION,
-              "point_sums": True, "loss": {"kc_weight": 0.001}},  # fmt: skip
+    "dense": {"val_kpts_fraction": SMALLEST_TABLE1_FRACTION, "point_sums": True},
 }
 # how the study validates and computes, not what the model learns: the paper's-settings rows take these too
 RUN_FIELDS = ("val_budget", "val_kpts_fraction", "val_threshold", "point_sums")

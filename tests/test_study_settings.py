@@ -22,9 +22,10 @@ def test_the_papers_settings_row_trains_with_the_papers_settings_and_the_studys_
     assert (paper["loss"]["k"], paper["loss"]["l1"], paper["loss"]["kc_weight"]) == (30, 0.01, 1.0)
     validation = {k: v for k, v in gnn_study.preset_config(preset).items() if k in gnn_study.RUN_FIELDS}
     assert conf == dict(paper, **validation)
-    # the study's own gat-sum row takes the preset's settings
+    # the study's own gat-sum row takes the preset's settings: small's own, dense's the paper's
     study = asdict(gnn_study.study_config("gat-sum", preset=preset))
-    assert study["images_per_step"] == gnn_study.preset_config(preset)["images_per_step"] != 1
+    assert study["images_per_step"] == gnn_study.preset_config(preset).get("images_per_step", 1)
+    assert (study == conf) == (preset == "dense")
 
 
 def test_dense_validates_at_the_smallest_table1_size_small_keeps_its_settings():
