@@ -39,7 +39,7 @@ SMALLEST_TABLE1_FRACTION = 3e4 / 2.8e6
 # Per preset, where it is not STUDY_CONFIG; chosen on the validation slice (docs/gnn.md):
 # - dense: the paper's own settings. STUDY_CONFIG fails there (128-image steps with L_KC at 0.001
 #   or 1 rank one-session cars first and validate at or below a random selection of the same
-#   size); one-image steps with L_KC at 1 validate at 0.744 (best of 20 epochs, world seed 0),
+#   size); one-image steps with L_KC at 1 validate at 0.765 (epoch 16 of 20, world seed 0),
 #   at 0.01 at 0.697 after one epoch (the paper's: 0.676 there). Validation at the smallest
 #   Table 1 size in kpts (≈ 22 per map image): 500 points would be 7, and a number of points is
 #   not a map size (epochs keep 3-20 kpts per point); g1 from the points' descriptor sums
