@@ -78,7 +78,11 @@ class MapSparsifier(nn.Module):
     def forward(self, blocks, x):
         """Scores of blocks[1]'s destination points; ``x``: blocks[0]'s source keypoints' descriptors."""
         f_desc = self.act(self.g1(blocks[0][VISIBILITY], x))
-        f_knn = self.knn_features(blocks[1][KNN], f_desc)
+        return self.point_scores(blocks[1][KNN], f_desc)
+
+    def point_scores(self, knn_block, f_desc):
+        """s = sigmoid(g3(g2(kNN block, f_desc))): the scores of the block's destination points."""
+        f_knn = self.knn_features(knn_block, f_desc)
         return torch.sigmoid(self.g3(f_knn)).squeeze(-1)
 
     def forward_sums(self, knn_block, desc_sum):
@@ -87,8 +91,7 @@ class MapSparsifier(nn.Module):
         (Σ_k x_k) W + b is its output: the keypoints need not be sampled, gathered and summed again
         at every step (``train``'s ``point_sums``), as ``score_points`` does for the whole map."""
         f_desc = self.act(torch.addmm(self.g1.bias, desc_sum, self.g1.weight))
-        f_knn = self.knn_features(knn_block[KNN], f_desc)
-        return torch.sigmoid(self.g3(f_knn)).squeeze(-1)
+        return self.point_scores(knn_block[KNN], f_desc)
 
 
 def blocks_input(g, blocks):

@@ -14,7 +14,7 @@ metrics so far), ``best.pt``, ``metrics.json`` and ``training.png``. ``--resume`
 the last checkpoint to the same weights an uninterrupted run reaches: nothing random is drawn
 outside the per-epoch seeded image order and the initial weights.
 
-May import: checkpoint, config, evaluate, graph, io_utils, kapture_io, labels, losses, model, sampler, schema, score,
+May import: checkpoint, config, evaluate, graph, io_utils, kapture_io, labels, losses, model, sampler, score,
 select_points, sparsify.
 """
 
@@ -26,6 +26,7 @@ import logging
 import tempfile
 import time
 from dataclasses import asdict, dataclass, field
+from functools import cached_property
 from pathlib import Path
 from typing import List, Optional, Tuple
 
@@ -90,7 +91,6 @@ class SliceData:
     area: torch.Tensor
     sampler: object
     point_sampler: object  # the three hops after g1's, for ``point_sums``
-    desc_sum: Optional[torch.Tensor] = None  # scoring_inputs' desc_sum, read when a step needs it
 
     @classmethod
     def from_graph(cls, name, g, label):
@@ -101,21 +101,18 @@ class SliceData:
         area = training_area(visibility, g.nodes["image"].data["split"].numpy())
         return cls(name, g, visibility, label, area, image_sampler(g), image_sampler(g, hops=POINT_HOPS))
 
-    def point_desc_sum(self):
-        if self.desc_sum is None:
-            from .schema import scoring_inputs
-
-            self.desc_sum = scoring_inputs(self.g)["desc_sum"]
-        return self.desc_sum
+    @cached_property
+    def desc_sum(self):
+        """The points' descriptor sums saved with the graph (``name``'s folder), read on the first
+        ``point_sums`` step only."""
+        return load_scoring_inputs(self.name)["desc_sum"]
 
     @classmethod
     def load(cls, graph_dir):
         g, _ = load_graph(graph_dir)
         if not (g.nodes["image"].data["split"] == 0).any():
             raise InputError(graph_dir, "no map image is in the training split: build it with --split CAMERA=train")
-        data = cls.from_graph(str(graph_dir), g, torch.from_numpy(load_labels(graph_dir).astype(np.float32)))
-        data.desc_sum = load_scoring_inputs(graph_dir)["desc_sum"]
-        return data
+        return cls.from_graph(str(graph_dir), g, torch.from_numpy(load_labels(graph_dir).astype(np.float32)))
 
 
 def step_loss(model, data: SliceData, images, conf: TrainConfig, sample_seed=0):
@@ -127,7 +124,7 @@ def step_loss(model, data: SliceData, images, conf: TrainConfig, sample_seed=0):
         import dgl
 
         knn_block = sample_blocks(data.point_sampler, data.g, seeds, sample_seed)[0]
-        s = model.forward_sums(knn_block, data.point_desc_sum()[knn_block.srcnodes["point"].data[dgl.NID]])
+        s = model.forward_sums(knn_block, data.desc_sum[knn_block.srcnodes["point"].data[dgl.NID]])
         points = knn_block.dstnodes["point"].data[dgl.NID].numpy()
     else:
         blocks = sample_blocks(data.sampler, data.g, seeds, sample_seed)

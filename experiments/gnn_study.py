@@ -62,7 +62,7 @@ def study_config(method, overrides=None, preset=None):
     study = preset_config(preset)
     if method in PAPER_SETTINGS:
         conf = train.method_config(PAPER_SETTINGS[method])
-        conf = config.override(conf, {k: v for k, v in study.items() if k in RUN_FIELDS}, "the study's validation")
+        conf = config.override(conf, {k: v for k, v in study.items() if k in RUN_FIELDS}, "the study's RUN_FIELDS")
     else:
         conf = config.override(train.method_config(method), study, f"the study's settings ({preset or 'default'})")
     return config.override(conf, overrides or {}, "--train-config")
