@@ -1,6 +1,7 @@
 """Train the GNN (paper Sec. 3.3-3.4 and 4): sampled image subgraphs, L_BCE + L_KC, AdamW.
 
-Each step takes ``images_per_step`` map images of one slice (the paper: one), samples their
+Each step takes ``images_per_step`` map images of one slice (the paper: one; ``step_images``
+"covisible": an image and the images sharing most points with it), samples their
 four-hop subgraphs (``sampler.image_sampler``; with ``point_sums`` the last three hops, g1 taking
 each point's descriptor sum saved with the graph), scores the points they observe and minimises
 L_BCE on those of the training area (the slice's K-Cover labels, ``labels_train.npz``) plus L_KC
@@ -61,6 +62,11 @@ class TrainConfig:
     betas: Tuple[float, float] = (0.9, 0.999)
     weight_decay: float = 0.01  # torch's AdamW default (the paper gives none)
     images_per_step: int = 1  # paper: one image per step
+    # "random": a step's images are drawn from the slice's shuffled order (the paper's rule at one
+    # image). "covisible": a step takes the next image of that order and the images_per_step - 1
+    # map images sharing most points with it not yet visited this epoch: their subgraphs overlap,
+    # so a step costs less per image (map-side visibility only, as every input)
+    step_images: str = "random"
     val_budget: int = 500  # points kept on the validation map
     # > 0: keep instead as many points as fit this fraction of the validation map's kpts (its
     # observations): epochs compared at equal map size, as Table 1 compares methods
@@ -107,6 +113,11 @@ class SliceData:
         ``point_sums`` step only."""
         return load_scoring_inputs(self.name)["desc_sum"]
 
+    @cached_property
+    def covisibility(self):
+        """(images × images) sparse counts of the points two map images share."""
+        return (self.images_points @ self.images_points.T).tocsr()
+
     @classmethod
     def load(cls, graph_dir):
         g, _ = load_graph(graph_dir)
@@ -135,13 +146,34 @@ def step_loss(model, data: SliceData, images, conf: TrainConfig, sample_seed=0):
     return total_loss(s, data.label[points], data.area[points], phi, conf.loss)
 
 
-def epoch_batches(slices: List[SliceData], epoch, seed, per_step):
+def covisible_groups(covisibility, order, size):
+    """``order`` cut into groups of up to ``size`` images: each group is the next unvisited image
+    of ``order`` and the ``size - 1`` unvisited images that share most points with it (ties: the
+    lower id), fewer where fewer share any."""
+    visited = np.zeros(covisibility.shape[0], bool)
+    groups = []
+    for i in order:
+        if visited[i]:
+            continue
+        row = covisibility.getrow(i)
+        free = ~visited[row.indices] & (row.indices != i)
+        cand, shared = row.indices[free], row.data[free]
+        group = [i, *cand[np.lexsort((cand, -shared))[: size - 1]]]
+        visited[group] = True
+        groups.append(np.asarray(group))
+    return groups
+
+
+def epoch_batches(slices: List[SliceData], epoch, seed, per_step, step_images="random"):
     """Seeded (slice index, image ids, sampler seed) batches covering every map image of every slice once."""
     rng = np.random.default_rng([seed, epoch])
     batches = []
     for k, d in enumerate(slices):
         order = rng.permutation(d.g.num_nodes("image"))
-        batches += [(k, order[i : i + per_step]) for i in range(0, len(order), per_step)]
+        if step_images == "covisible":
+            batches += [(k, group) for group in covisible_groups(d.covisibility, order, per_step)]
+        else:
+            batches += [(k, order[i : i + per_step]) for i in range(0, len(order), per_step)]
     sample_seeds = rng.integers(0, 2**31, len(batches))
     return [(*batches[i], int(s)) for i, s in zip(rng.permutation(len(batches)), sample_seeds)]
 
@@ -197,6 +229,8 @@ def main(graphs, out, val: Validation, conf: Optional[TrainConfig] = None, seed=
     out = Path(out)
     if conf.epochs < 1 or conf.images_per_step < 1 or conf.val_budget < 1:
         raise InputError("--config", "epochs, images_per_step and val_budget must be at least 1")
+    if conf.step_images not in ("random", "covisible"):
+        raise InputError("--config", f"step_images {conf.step_images!r}: random or covisible")
     if not 0 <= conf.val_kpts_fraction <= 1:
         raise InputError("--config", f"val_kpts_fraction {conf.val_kpts_fraction}: give a fraction in [0, 1]")
     from .evaluate import THRESHOLDS
@@ -235,7 +269,7 @@ def main(graphs, out, val: Validation, conf: Optional[TrainConfig] = None, seed=
         for epoch in range(start, conf.epochs):
             t0 = time.perf_counter()
             model.train()
-            batches = epoch_batches(slices, epoch, seed, conf.images_per_step)
+            batches = epoch_batches(slices, epoch, seed, conf.images_per_step, conf.step_images)
             sums = np.zeros(3)
             bar = tqdm(batches, desc=f"epoch {epoch + 1}/{conf.epochs}", disable=not progress, leave=False)
             for k, images, sample_seed in bar:

@@ -1,12 +1,15 @@
-"""Seconds per training step: g1 from the sampled keypoints against g1 from the points' sums.
+"""Seconds per trained image: g1 from the sampled keypoints, from the points' sums, and steps of co-visible images.
 
-    python experiments/bench_training.py --graph RUN/graphs/slice1 [--steps 100] [--images-per-step 1]
-                                         [--method gat-sum]
+    python experiments/bench_training.py --graph RUN/graphs/slice1 [--images 100] [--images-per-step 1]
+                                         [--covisible 8] [--method gat-sum]
 
-Both paths (``TrainConfig.point_sums`` False / True) take the same images of one labelled graph
-folder (``run_experiment.py`` writes them under ``graphs/``) and do what a training step does:
-sample, forward, L_BCE + L_KC, backward, AdamW. The two alternate in rounds of ten steps, so
-that whatever else the machine is doing weighs on both alike; the ratio is the number to keep.
+Three ways through the same images of one labelled graph folder (``run_experiment.py`` writes
+them under ``graphs/``), each doing what a training step does (sample, forward, L_BCE + L_KC,
+backward, AdamW): ``images-per-step`` images of the epoch's random order with g1 from the
+sampled keypoints (``point_sums`` False), the same steps from the points' sums (True), and from
+the sums in steps of ``--covisible`` co-visible images (``step_images`` "covisible"). The three
+alternate in rounds of about ten steps' images, so that whatever else the machine is doing weighs
+on all alike; the ratios are the numbers to keep.
 
 May import: dglmapsparse.
 """
@@ -21,8 +24,8 @@ import torch
 from dglmapsparse import model, train
 
 
-def time_steps(data, conf, batches, seed=0):
-    """Seconds per step over ``batches`` (lists of image ids), a fresh model and optimizer."""
+def time_images(data, conf, batches, seed=0):
+    """Seconds per image over ``batches`` (arrays of image ids), a fresh model and optimizer."""
     net = model.build(int(data.g.nodes["keypoint"].data["desc"].shape[1]), conf.model, seed)
     opt = torch.optim.AdamW(net.parameters(), lr=conf.lr)
     t0 = time.perf_counter()
@@ -31,38 +34,48 @@ def time_steps(data, conf, batches, seed=0):
         opt.zero_grad()
         loss.backward()
         opt.step()
-    return (time.perf_counter() - t0) / len(batches)
+    return (time.perf_counter() - t0) / sum(map(len, batches))
 
 
-def main(graph, steps=100, images_per_step=1, method="gat-sum", seed=0):
+def main(graph, images=100, images_per_step=1, covisible=8, method="gat-sum", seed=0):
     data = train.SliceData.load(graph)
-    rng = np.random.default_rng(seed)
-    n = data.g.num_nodes("image")
-    batches = [rng.choice(n, images_per_step, replace=False) for _ in range(steps)]
-    confs = {
-        k: train.config_mod.override(train.method_config(method), {"point_sums": k}, "bench") for k in (False, True)
-    }
-    times = {False: [], True: []}
-    for r in range(0, steps, 10):
-        for k in (False, True):
-            times[k].append(time_steps(data, confs[k], batches[r : r + 10]))
-    per_step = {k: float(np.mean(v)) for k, v in times.items()}
+    base = train.method_config(method)
+    arms = {
+        f"g1 from keypoints, {images_per_step} image(s) per step": ({"point_sums": False}, images_per_step),
+        f"g1 from point sums, {images_per_step} image(s) per step": ({"point_sums": True}, images_per_step),
+        f"g1 from point sums, {covisible} co-visible images per step": (
+            {"point_sums": True, "step_images": "covisible"}, covisible),
+    }  # fmt: skip
+    times = {}
+    for name, (changes, per_step) in arms.items():
+        conf = train.config_mod.override(base, {**changes, "images_per_step": per_step}, "bench")
+        batches = [b[1] for b in train.epoch_batches([data], 0, seed, per_step, conf.step_images)]
+        take = np.cumsum([len(b) for b in batches]) <= images
+        arms[name] = conf, batches[: max(1, int(take.sum()))]
+        times[name] = []
+    for r in range(10):  # ten rounds, each a tenth of every arm's steps
+        for name, (conf, batches) in arms.items():
+            part = np.array_split(np.arange(len(batches)), 10)[r]
+            if len(part):
+                times[name].append(time_images(data, conf, [batches[i] for i in part]))
+    per_image = {k: float(np.mean(v)) for k, v in times.items()}
     print(
         f"{graph}: {data.g.num_nodes('image')} images, {data.g.num_nodes('keypoint')} keypoints, "
-        f"{data.g.num_nodes('point')} points; {steps} steps of {images_per_step} image(s), {method}, "
+        f"{data.g.num_nodes('point')} points; about {images} images per arm, {method}, "
         f"{torch.get_num_threads()} threads"
     )
-    print(f"  g1 from keypoints:   {per_step[False] * 1e3:.0f} ms per step")
-    print(f"  g1 from point sums:  {per_step[True] * 1e3:.0f} ms per step")
-    print(f"  ratio {per_step[False] / per_step[True]:.2f}x")
-    return per_step
+    first = next(iter(per_image.values()))
+    for name, t in per_image.items():
+        print(f"  {name}: {t * 1e3:.0f} ms per image ({first / t:.2f}x)")
+    return per_image
 
 
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--graph", type=Path, required=True, help="a graph folder with training labels")
-    parser.add_argument("--steps", type=int, default=100)
+    parser.add_argument("--images", type=int, default=100, help="images per arm")
     parser.add_argument("--images-per-step", type=int, default=1)
+    parser.add_argument("--covisible", type=int, default=8, help="images per co-visible step")
     parser.add_argument("--method", default="gat-sum", choices=sorted(train.METHODS))
     a = parser.parse_args()
-    main(a.graph, a.steps, a.images_per_step, a.method)
+    main(a.graph, a.images, a.images_per_step, a.covisible, a.method)

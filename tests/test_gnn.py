@@ -315,3 +315,42 @@ def test_validation_at_a_fraction_of_the_maps_kpts(trainable, val, tmp_path):
     assert 0.9 * fraction * total <= row["val_n_kpts"] <= fraction * total
     with pytest.raises(InputError, match="val_kpts_fraction"):
         train.main([trainable], tmp_path / "bad", val, quick_conf(val_kpts_fraction=2.0), seed=0, progress=False)
+
+
+def test_covisible_steps_visit_every_image_once_with_its_most_covisible(trainable):
+    data = train.SliceData.load(trainable)
+    cov = data.covisibility.toarray()
+    n = cov.shape[0]
+    order = np.random.default_rng(0).permutation(n)
+    groups = train.covisible_groups(data.covisibility, order, 8)
+    assert sorted(np.concatenate(groups).tolist()) == list(range(n)) and max(map(len, groups)) == 8
+    visited = np.zeros(n, bool)
+    for group in groups:
+        seed, rest = group[0], group[1:]
+        assert seed == order[~visited[order]][0]  # the next unvisited image of the order
+        free = np.flatnonzero(~visited & (np.arange(n) != seed))
+        shared = cov[seed, free]
+        # no unvisited image left out shares more points with the seed than one taken
+        left_out = np.setdiff1d(free, rest)
+        assert len(rest) == 0 or cov[seed, left_out].max(initial=0) <= cov[seed, rest].min()
+        assert (cov[seed, rest] > 0).all() and (len(rest) == 7 or (shared > 0).sum() == len(rest))
+        visited[group] = True
+    # seeded: the same epoch gives the same steps, another epoch others, random steps unchanged
+    a = train.epoch_batches([data, data], 3, 0, 8, "covisible")
+    b = train.epoch_batches([data, data], 3, 0, 8, "covisible")
+    assert all(x[0] == y[0] and np.array_equal(x[1], y[1]) and x[2] == y[2] for x, y in zip(a, b))
+    assert sum(len(x[1]) for x in a) == 2 * n
+    c = train.epoch_batches([data, data], 4, 0, 8, "covisible")
+    assert any(not np.array_equal(x[1], y[1]) for x, y in zip(a, c))
+    r = train.epoch_batches([data], 3, 0, 8)
+    rng = np.random.default_rng([0, 3])
+    order = rng.permutation(n)
+    assert sorted(map(tuple, (x[1] for x in r))) == sorted(tuple(order[i : i + 8]) for i in range(0, n, 8))
+
+    # a covisible step of B images touches fewer points than B images of the random order
+    def points_touched(batches):
+        return np.mean([len(np.unique(data.images_points[x[1]].indices)) for x in batches])
+
+    assert points_touched(a[:5]) < points_touched(r[:5])
+    with pytest.raises(InputError, match="step_images"):
+        train.main([trainable], "unused", None, quick_conf(step_images="nearby"), progress=False)
