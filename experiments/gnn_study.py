@@ -43,7 +43,8 @@ SMALLEST_TABLE1_FRACTION = 3e4 / 2.8e6
 #   at 0.01 at 0.697 after one epoch (the paper's: 0.676 there). Validation at the smallest
 #   Table 1 size in kpts (≈ 22 per map image): 500 points would be 7, and a number of points is
 #   not a map size (epochs keep 3-20 kpts per point); g1 from the points' descriptor sums
-#   (point_sums: the same equations, quicker steps).
+#   (point_sums: the same equations, quicker steps). Steps of 8 co-visible images (step_images,
+#   2.3x less time per image) validate at 0.740 (best of 20 epochs): not better, not taken.
 STUDY_CONFIGS = {
     "dense": {"val_kpts_fraction": SMALLEST_TABLE1_FRACTION, "point_sums": True},
 }
