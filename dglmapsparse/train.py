@@ -146,6 +146,9 @@ def step_loss(model, data: SliceData, images, conf: TrainConfig, sample_seed=0):
     return total_loss(s, data.label[points], data.area[points], phi, conf.loss)
 
 
+STEP_IMAGES = ("random", "covisible")  # TrainConfig.step_images
+
+
 def covisible_groups(covisibility, order, size):
     """``order`` cut into groups of up to ``size`` images: each group is the next unvisited image
     of ``order`` and the ``size - 1`` unvisited images that share most points with it (ties: the
@@ -229,8 +232,8 @@ def main(graphs, out, val: Validation, conf: Optional[TrainConfig] = None, seed=
     out = Path(out)
     if conf.epochs < 1 or conf.images_per_step < 1 or conf.val_budget < 1:
         raise InputError("--config", "epochs, images_per_step and val_budget must be at least 1")
-    if conf.step_images not in ("random", "covisible"):
-        raise InputError("--config", f"step_images {conf.step_images!r}: random or covisible")
+    if conf.step_images not in STEP_IMAGES:
+        raise InputError("--config", f"step_images {conf.step_images!r}: one of {', '.join(STEP_IMAGES)}")
     if not 0 <= conf.val_kpts_fraction <= 1:
         raise InputError("--config", f"val_kpts_fraction {conf.val_kpts_fraction}: give a fraction in [0, 1]")
     from .evaluate import THRESHOLDS

@@ -46,15 +46,15 @@ def main(graph, images=100, images_per_step=1, covisible=8, method="gat-sum", se
         f"g1 from point sums, {covisible} co-visible images per step": (
             {"point_sums": True, "step_images": "covisible"}, covisible),
     }  # fmt: skip
-    times = {}
+    plans = {}  # arm -> (its config, its steps' image ids, about ``images`` images in all)
     for name, (changes, per_step) in arms.items():
         conf = train.config_mod.override(base, {**changes, "images_per_step": per_step}, "bench")
         batches = [b[1] for b in train.epoch_batches([data], 0, seed, per_step, conf.step_images)]
         take = np.cumsum([len(b) for b in batches]) <= images
-        arms[name] = conf, batches[: max(1, int(take.sum()))]
-        times[name] = []
+        plans[name] = conf, batches[: max(1, int(take.sum()))]
+    times = {name: [] for name in plans}
     for r in range(10):  # ten rounds, each a tenth of every arm's steps
-        for name, (conf, batches) in arms.items():
+        for name, (conf, batches) in plans.items():
             part = np.array_split(np.arange(len(batches)), 10)[r]
             if len(part):
                 times[name].append(time_images(data, conf, [batches[i] for i in part]))
