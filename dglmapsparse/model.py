@@ -93,6 +93,39 @@ class MapSparsifier(nn.Module):
         f_desc = self.act(torch.addmm(self.g1.bias, desc_sum, self.g1.weight))
         return self.point_scores(knn_block[KNN], f_desc)
 
+    def forward_table(self, desc_sum, nbr, dst):
+        """``forward_sums`` with the kNN block as a table: ``desc_sum`` (n_src, D) of the source
+        points, ``nbr`` (n, k+1) and ``dst`` (n,) rows into it of each scored point's kNN
+        in-neighbours and of the point itself. g2 is linear up to its aggregation, so W Σ_j a_ij f_j
+        stands for Σ_j a_ij W f_j: the projection runs on the n scored points, not on the n_src
+        sources (3.6x more on `dense`), and the whole step is dense tensor algebra instead of DGL's
+        per-block kernels (``experiments/bench_training.py``: 1.7x quicker training steps)."""
+        f = self.act(torch.addmm(self.g1.bias, desc_sum, self.g1.weight))
+        g2, gather, n = self.g2, nn.functional.embedding, len(dst)
+        if self.conf.g2.startswith("gat"):
+            heads, width = g2._num_heads, g2._out_feats
+            w = g2.fc.weight.view(heads, width, -1)  # W_h: (H, F, D)
+            # a_l·(W_h f) = (a_l W_h)·f, as score_points
+            w_attn = torch.cat(
+                [(w * g2.attn_l.view(heads, width, 1)).sum(1), (w * g2.attn_r.view(heads, width, 1)).sum(1)]
+            )
+            el, er = (f @ w_attn.T).split(heads, dim=1)
+            e = nn.functional.leaky_relu(gather(nbr, el) + gather(dst, er)[:, None, :], g2.leaky_relu.negative_slope)
+            a = torch.softmax(e, dim=1)  # (n, k+1, H): edge softmax over each point's neighbours
+            agg = torch.bmm(a.transpose(1, 2), gather(nbr, f))  # (n, H, D): Σ_j a_ijh f_j
+            # Σ_h (W_h agg_h + b_h): one product against the heads' weights side by side
+            summed = torch.addmm(
+                g2.bias.view(heads, width).sum(0), agg.reshape(n, -1), w.transpose(1, 2).reshape(-1, width)
+            )
+            f_knn = summed if self.conf.g2 == "gat-sum" else nn.functional.elu(summed / heads)
+        else:
+            mean = gather(nbr, f).mean(dim=1)  # both take the in-neighbours' mean
+            if self.conf.g2 == "graphconv":
+                f_knn = self.act(torch.addmm(g2.bias, mean, g2.weight))
+            else:
+                f_knn = self.act(g2.fc_self(gather(dst, f)) + g2.fc_neigh(mean))
+        return torch.sigmoid(self.g3(f_knn)).squeeze(-1)
+
 
 def blocks_input(g, blocks):
     """``input_features`` of blocks[0]'s source keypoints, the only input ``forward`` takes."""

@@ -108,10 +108,14 @@ class SliceData:
         return cls(name, g, visibility, label, area, image_sampler(g), image_sampler(g, hops=POINT_HOPS))
 
     @cached_property
+    def scoring(self):
+        """The points' descriptor sums and kNN table saved with the graph (``name``'s folder), read
+        on the first ``point_sums`` step only."""
+        return load_scoring_inputs(self.name)
+
+    @property
     def desc_sum(self):
-        """The points' descriptor sums saved with the graph (``name``'s folder), read on the first
-        ``point_sums`` step only."""
-        return load_scoring_inputs(self.name)["desc_sum"]
+        return self.scoring["desc_sum"]
 
     @cached_property
     def covisibility(self):
@@ -131,7 +135,12 @@ def step_loss(model, data: SliceData, images, conf: TrainConfig, sample_seed=0):
     from .sampler import sample_blocks
 
     seeds = {"image": torch.as_tensor(images, dtype=data.g.idtype)}
-    if conf.point_sums:
+    if conf.point_sums and data.scoring["knn"] is not None:
+        # the kNN block as rows of the graph's kNN table: no sampling, no DGL kernels (forward_table)
+        points = np.unique(data.images_points[np.asarray(images)].indices)
+        sources, nbr = torch.unique(data.scoring["knn"][points], return_inverse=True)
+        s = model.forward_table(data.desc_sum[sources], nbr, torch.searchsorted(sources, torch.from_numpy(points)))
+    elif conf.point_sums:
         import dgl
 
         knn_block = sample_blocks(data.point_sampler, data.g, seeds, sample_seed)[0]

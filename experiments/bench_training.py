@@ -1,20 +1,23 @@
-"""Seconds per trained image: g1 from the sampled keypoints, from the points' sums, and steps of co-visible images.
+"""Seconds per trained image: g1 from sampled keypoints or from point sums (kNN block or table), co-visible steps.
 
     python experiments/bench_training.py --graph RUN/graphs/slice1 [--images 100] [--images-per-step 1]
                                          [--covisible 8] [--method gat-sum]
 
-Three ways through the same images of one labelled graph folder (``run_experiment.py`` writes
+Four ways through the same images of one labelled graph folder (``run_experiment.py`` writes
 them under ``graphs/``), each doing what a training step does (sample, forward, L_BCE + L_KC,
 backward, AdamW): ``images-per-step`` images of the epoch's random order with g1 from the
-sampled keypoints (``point_sums`` False), the same steps from the points' sums (True), and from
-the sums in steps of ``--covisible`` co-visible images (``step_images`` "covisible"). The three
-alternate in rounds of about ten steps' images, so that whatever else the machine is doing weighs
-on all alike; the ratios are the numbers to keep.
+sampled keypoints (``point_sums`` False), the same steps from the points' sums (True) through
+DGL's sampled kNN block (what a graph without a kNN table gets) and through the graph's kNN table
+(``model.forward_table``, what training uses), and from the sums in steps of ``--covisible``
+co-visible images (``step_images`` "covisible"). The arms alternate in rounds of about ten steps'
+images, so that whatever else the machine is doing weighs on all alike; the ratios are the numbers
+to keep.
 
 May import: dglmapsparse.
 """
 
 import argparse
+import dataclasses
 import time
 from pathlib import Path
 
@@ -39,25 +42,30 @@ def time_images(data, conf, batches, seed=0):
 
 def main(graph, images=100, images_per_step=1, covisible=8, method="gat-sum", seed=0):
     data = train.SliceData.load(graph)
+    no_table = dataclasses.replace(data)
+    no_table.scoring = {**data.scoring, "knn": None}  # step_loss then samples DGL's kNN block
     base = train.method_config(method)
     arms = {
-        f"g1 from keypoints, {images_per_step} image(s) per step": ({"point_sums": False}, images_per_step),
-        f"g1 from point sums, {images_per_step} image(s) per step": ({"point_sums": True}, images_per_step),
-        f"g1 from point sums, {covisible} co-visible images per step": (
-            {"point_sums": True, "step_images": "covisible"}, covisible),
+        f"g1 from keypoints, {images_per_step} image(s) per step": ({"point_sums": False}, images_per_step, data),
+        f"g1 from point sums, DGL's kNN block, {images_per_step} image(s) per step": (
+            {"point_sums": True}, images_per_step, no_table),
+        f"g1 from point sums, kNN table, {images_per_step} image(s) per step": (
+            {"point_sums": True}, images_per_step, data),
+        f"g1 from point sums, kNN table, {covisible} co-visible images per step": (
+            {"point_sums": True, "step_images": "covisible"}, covisible, data),
     }  # fmt: skip
-    plans = {}  # arm -> (its config, its steps' image ids, about ``images`` images in all)
-    for name, (changes, per_step) in arms.items():
+    plans = {}  # arm -> (its config, its steps' image ids, about ``images`` images in all, its data)
+    for name, (changes, per_step, d) in arms.items():
         conf = train.config_mod.override(base, {**changes, "images_per_step": per_step}, "bench")
         batches = [b[1] for b in train.epoch_batches([data], 0, seed, per_step, conf.step_images)]
         take = np.cumsum([len(b) for b in batches]) <= images
-        plans[name] = conf, batches[: max(1, int(take.sum()))]
+        plans[name] = conf, batches[: max(1, int(take.sum()))], d
     times = {name: [] for name in plans}
     for r in range(10):  # ten rounds, each a tenth of every arm's steps
-        for name, (conf, batches) in plans.items():
+        for name, (conf, batches, d) in plans.items():
             part = np.array_split(np.arange(len(batches)), 10)[r]
             if len(part):
-                times[name].append(time_images(data, conf, [batches[i] for i in part]))
+                times[name].append(time_images(d, conf, [batches[i] for i in part]))
     per_image = {k: float(np.mean(v)) for k, v in times.items()}
     print(
         f"{graph}: {data.g.num_nodes('image')} images, {data.g.num_nodes('keypoint')} keypoints, "

@@ -60,22 +60,38 @@ def test_gradients_reach_every_layer(trainable, kind):
 @pytest.mark.parametrize("kind", model.G2_KINDS)
 def test_steps_from_point_sums_equal_steps_from_keypoints(trainable, kind):
     # g1 sums then maps linearly: its sum taken once per map gives a step the same losses and
-    # gradients as the sampled keypoints do, for every g2
+    # gradients as the sampled keypoints do, for every g2, through DGL's kNN block (a graph without
+    # a kNN table) and through the table (forward_table, projecting after g2's aggregation)
+    import dataclasses
+
     data = train.SliceData.load(trainable)
+    no_table = dataclasses.replace(data)
+    no_table.scoring = {**data.scoring, "knn": None}
     images = np.arange(0, data.g.num_nodes("image"), 3)
-    grads = []
-    for point_sums in (False, True):
+    runs = []
+    for point_sums, d in ((False, data), (True, no_table), (True, data)):
         conf = quick_conf(model={"g2": kind}, point_sums=point_sums)
         net = model.build(128, conf.model, seed=1)
-        loss, l_bce, l_kc = train.step_loss(net, data, images, conf)
+        loss, l_bce, l_kc = train.step_loss(net, d, images, conf)
         loss.backward()
-        grads.append(([float(loss), float(l_bce), float(l_kc)], [p.grad.clone() for p in net.parameters()]))
-    (l_keypoints, g_keypoints), (l_sums, g_sums) = grads
-    np.testing.assert_allclose(l_sums, l_keypoints, rtol=1e-5)
-    assert len(g_sums) == len(g_keypoints) >= 6
-    for a, b in zip(g_sums, g_keypoints):
-        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6)
-        assert float(a.abs().sum()) > 0
+        runs.append(([float(loss), float(l_bce), float(l_kc)], [p.grad.clone() for p in net.parameters()]))
+    (l_keypoints, g_keypoints), *sums = runs
+    for l_sums, g_sums in sums:
+        np.testing.assert_allclose(l_sums, l_keypoints, rtol=1e-5)
+        assert len(g_sums) == len(g_keypoints) >= 6
+        for a, b in zip(g_sums, g_keypoints):
+            torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6)
+            assert float(a.abs().sum()) > 0
+    with torch.no_grad():  # the table's scores are forward_sums' scores, point by point
+        import dgl
+
+        block = sampler.sample_blocks(data.point_sampler, data.g, {"image": torch.tensor([2], dtype=data.g.idtype)})[0]
+        points = block.dstnodes["point"].data[dgl.NID]
+        reference = net.forward_sums(block, data.desc_sum[block.srcnodes["point"].data[dgl.NID]])
+        sources, nbr = torch.unique(data.scoring["knn"][points], return_inverse=True)
+        table = net.forward_table(data.desc_sum[sources], nbr, torch.searchsorted(sources, points))
+    assert len(points) > 20 and reference.std() > 1e-4
+    torch.testing.assert_close(table, reference, rtol=0, atol=1e-6)
 
 
 def test_knn_table_in_any_edge_order(trainable):
