@@ -1,14 +1,15 @@
 """Train the GNN (paper Sec. 3.3-3.4 and 4): sampled image subgraphs, L_BCE + L_KC, AdamW.
 
 Each step takes ``images_per_step`` map images of one slice (the paper: one; ``step_images``
-"covisible": an image and the images sharing most points with it), samples their
-four-hop subgraphs (``sampler.image_sampler``; with ``point_sums`` the last three hops, g1 taking
-each point's descriptor sum saved with the graph), scores the points they observe and minimises
-L_BCE on those of the training area (the slice's K-Cover labels, ``labels_train.npz``) plus L_KC
-on the images (every map image, training and test areas). An epoch visits every map image of every
-training graph once, in a seeded order. After each epoch the validation slice is scored whole,
-sparsified at ``val_budget`` points by the paper's selection rule and its validation queries
-localized with the fast localizer; the epoch of best validation recall is kept as ``best.pt``.
+"covisible": an image and the images sharing most points with it), samples their four-hop subgraphs
+(``sampler.image_sampler``; with ``point_sums`` none: g1 takes each point's descriptor sum and g2
+the kNN table, both saved with the graph, ``model.forward_table``), scores the points they observe
+and minimises L_BCE on those of the training area (the slice's K-Cover labels,
+``labels_train.npz``) plus L_KC on the images (every map image, training and test areas). An epoch
+visits every map image of every training graph once, in a seeded order. After each epoch the
+validation slice is scored whole, sparsified at ``val_budget`` points by the paper's selection rule
+and its validation queries localized with the fast localizer; the epoch of best validation recall
+is kept as ``best.pt``.
 
 Outputs (``--out``): ``checkpoints/epoch_NNN.pt`` after every epoch (weights, optimizer state,
 metrics so far), ``best.pt``, ``metrics.json`` and ``training.png``. ``--resume`` continues from
@@ -72,9 +73,9 @@ class TrainConfig:
     # observations): epochs compared at equal map size, as Table 1 compares methods
     val_kpts_fraction: float = 0.0
     val_threshold: str = "mean"  # a recall key of evaluate.THRESHOLDS, or "mean" of the three
-    # True: g1 from each point's sum of keypoint descriptors, taken once per map (model.forward_sums),
-    # not from the sampled keypoints at every step: the same equations, 1.5x quicker steps on `dense`
-    # (experiments/bench_training.py, docs/gnn.md)
+    # True: g1 from each point's sum of keypoint descriptors, taken once per map, not from the sampled
+    # keypoints at every step, and g2 on the graph's kNN table (model.forward_table): the same
+    # equations, 2.7x quicker one-image steps on `dense` (experiments/bench_training.py, docs/gnn.md)
     point_sums: bool = False
     model: ModelConfig = field(default_factory=ModelConfig)
     loss: LossConfig = field(default_factory=LossConfig)
