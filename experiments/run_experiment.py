@@ -53,12 +53,14 @@ BASELINES = ("random", "ilp-map", "ilp-query")
 METHODS = BASELINES + gnn_study.METHODS
 DEFAULT_METHODS = BASELINES + ("gat-sum",)
 ALL = tuple(m for m in METHODS if m not in gnn_study.PAPER_SETTINGS)
-# Each preset's budgets reach down to the smallest Table 1 size (3 × 10⁴ of 2.8 × 10⁶ kpts) for every method.
+# Each preset's budgets reach down to the smallest Table 1 size (3 × 10⁴ of 2.8 × 10⁶ kpts) for every method;
+# dense's reach up to the largest (2 × 10⁵: ≈ 64,600 kpts) too: gat-sum keeps ≈ 5.5 kpts per point there,
+# so 10,000 points stay below it
 BUDGETS = {
     "tiny": [5, 20, 100, 300],
     "small": [30, 60, 125, 250, 500, 1000, 2000],
     "paper": [5000, 10000, 20000, 40000],
-    "dense": [250, 500, 1000, 2000, 4000, 10000],
+    "dense": [250, 500, 1000, 2000, 4000, 10000, 15000],
     "cmu": [1000, 2500, 5000, 10000, 20000, 40000],
 }
 # CBC finds no incumbent within a minute on a paper-size slice, while the rounded LP relaxation
