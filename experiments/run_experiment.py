@@ -54,8 +54,8 @@ METHODS = BASELINES + gnn_study.METHODS
 DEFAULT_METHODS = BASELINES + ("gat-sum",)
 ALL = tuple(m for m in METHODS if m not in gnn_study.PAPER_SETTINGS)
 # Each preset's budgets reach down to the smallest Table 1 size (3 × 10⁴ of 2.8 × 10⁶ kpts) for every method;
-# dense's reach up to the largest (2 × 10⁵: ≈ 64,600 kpts) too: gat-sum keeps ≈ 5.5 kpts per point there,
-# so 10,000 points stay below it
+# dense's reach past the largest (2 × 10⁵: ≈ 64,600 kpts) too: 10,000 of gat-sum's points keep 63,600-65,000
+# kpts (world seed 0, slice1), Random's 69,000, too near it for every slice and seed
 BUDGETS = {
     "tiny": [5, 20, 100, 300],
     "small": [30, 60, 125, 250, 500, 1000, 2000],
