@@ -99,16 +99,13 @@ class MapSparsifier(nn.Module):
         in-neighbours and of the point itself. g2 is linear up to its aggregation, so W Σ_j a_ij f_j
         stands for Σ_j a_ij W f_j: the projection runs on the n scored points, not on the n_src
         sources (3.6x more on `dense`), and the whole step is dense tensor algebra instead of DGL's
-        per-block kernels (``experiments/bench_training.py``: 1.7x quicker training steps)."""
+        per-block kernels (``experiments/bench_training.py``: 1.9x quicker one-image steps than DGL's kNN
+        block)."""
         f = self.act(torch.addmm(self.g1.bias, desc_sum, self.g1.weight))
         g2, gather, n = self.g2, nn.functional.embedding, len(dst)
         if self.conf.g2.startswith("gat"):
             heads, width = g2._num_heads, g2._out_feats
-            w = g2.fc.weight.view(heads, width, -1)  # W_h: (H, F, D)
-            # a_l·(W_h f) = (a_l W_h)·f, as score_points
-            w_attn = torch.cat(
-                [(w * g2.attn_l.view(heads, width, 1)).sum(1), (w * g2.attn_r.view(heads, width, 1)).sum(1)]
-            )
+            w, w_attn = _attention_weights(g2)
             el, er = (f @ w_attn.T).split(heads, dim=1)
             e = nn.functional.leaky_relu(gather(nbr, el) + gather(dst, er)[:, None, :], g2.leaky_relu.negative_slope)
             a = torch.softmax(e, dim=1)  # (n, k+1, H): edge softmax over each point's neighbours
@@ -125,6 +122,21 @@ class MapSparsifier(nn.Module):
             else:
                 f_knn = self.act(g2.fc_self(gather(dst, f)) + g2.fc_neigh(mean))
         return torch.sigmoid(self.g3(f_knn)).squeeze(-1)
+
+
+def _attention_weights(gat):
+    """GATConv's W_h as (H, F, D) and its attention vectors folded into them, (2H, D): a_l·(W_h f) =
+    (a_l W_h)·f, so both attention terms come from one narrow product with f, not from W_h f."""
+    heads, width = gat._num_heads, gat._out_feats
+    w = gat.fc.weight.view(heads, width, -1)
+    return w, torch.cat([(w * gat.attn_l.view(heads, width, 1)).sum(1), (w * gat.attn_r.view(heads, width, 1)).sum(1)])
+
+
+def knn_rows(knn, points):
+    """``forward_table``'s indices for scoring ``points`` (sorted ids): the source points (their kNN
+    in-neighbours, sorted), each point's neighbour rows and its own row among the sources."""
+    sources, nbr = torch.unique(knn[points], return_inverse=True)
+    return sources, nbr, torch.searchsorted(sources, torch.as_tensor(points))
 
 
 def blocks_input(g, blocks):
@@ -191,11 +203,7 @@ def score_points(model, desc_sum, knn, device="cpu"):
         if conf.g2.startswith("gat"):
             heads, width = g2._num_heads, g2._out_feats
             z = g2.fc(f_desc)  # (N_p, H * F): W_h f_j
-            # a_l·(W_h f) = (a_l W_h)·f: both attention terms from one narrow product, not from z
-            w = g2.fc.weight.view(heads, width, -1)  # (H, F, D)
-            w_attn = torch.cat(
-                [(w * g2.attn_l.view(heads, width, 1)).sum(1), (w * g2.attn_r.view(heads, width, 1)).sum(1)]
-            )
+            _, w_attn = _attention_weights(g2)
             el, er = (f_desc @ w_attn.T).split(heads, dim=1)  # (N_p, H) each
             e = (el[knn] + er[:, None, :]).transpose(1, 2).contiguous()  # (N_p, H, k+1): softmax along rows
             a = torch.nn.functional.leaky_relu_(e, g2.leaky_relu.negative_slope)
@@ -233,6 +241,6 @@ def score_map(model, g):
 
 
 __all__ = [
-    "INPUTS", "G2_KINDS", "ModelConfig", "MapSparsifier", "build", "input_features", "knn_table", "score_map",
-    "score_points", "scoring_inputs",
+    "INPUTS", "G2_KINDS", "ModelConfig", "MapSparsifier", "build", "input_features", "knn_rows", "knn_table",
+    "score_map", "score_points", "scoring_inputs",
 ]  # fmt: skip

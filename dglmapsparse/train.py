@@ -41,7 +41,7 @@ from .graph import load_graph, load_meta, load_scoring_inputs
 from .io_utils import InputError, atomic_file, run_lock, to_json
 from .labels import load_labels
 from .losses import LossConfig, to_torch_sparse, total_loss, training_area
-from .model import ModelConfig, blocks_input, build, scored_points
+from .model import ModelConfig, blocks_input, build, knn_rows, scored_points
 
 logger = logging.getLogger(__name__)
 
@@ -118,6 +118,15 @@ class SliceData:
     def desc_sum(self):
         return self.scoring["desc_sum"]
 
+    def without_knn_table(self):
+        """The same slice as a graph without a kNN table sees it: ``point_sums`` steps then sample
+        DGL's kNN block (the reference ``forward_table`` is tested and timed against)."""
+        import dataclasses
+
+        other = dataclasses.replace(self)
+        other.scoring = {**self.scoring, "knn": None}
+        return other
+
     @cached_property
     def covisibility(self):
         """(images × images) sparse counts of the points two map images share."""
@@ -139,8 +148,8 @@ def step_loss(model, data: SliceData, images, conf: TrainConfig, sample_seed=0):
     if conf.point_sums and data.scoring["knn"] is not None:
         # the kNN block as rows of the graph's kNN table: no sampling, no DGL kernels (forward_table)
         points = np.unique(data.images_points[np.asarray(images)].indices)
-        sources, nbr = torch.unique(data.scoring["knn"][points], return_inverse=True)
-        s = model.forward_table(data.desc_sum[sources], nbr, torch.searchsorted(sources, torch.from_numpy(points)))
+        sources, nbr, dst = knn_rows(data.scoring["knn"], points)
+        s = model.forward_table(data.desc_sum[sources], nbr, dst)
     elif conf.point_sums:
         import dgl
 

@@ -17,7 +17,6 @@ May import: dglmapsparse.
 """
 
 import argparse
-import dataclasses
 import time
 from pathlib import Path
 
@@ -42,8 +41,7 @@ def time_images(data, conf, batches, seed=0):
 
 def main(graph, images=100, images_per_step=1, covisible=8, method="gat-sum", seed=0):
     data = train.SliceData.load(graph)
-    no_table = dataclasses.replace(data)
-    no_table.scoring = {**data.scoring, "knn": None}  # step_loss then samples DGL's kNN block
+    no_table = data.without_knn_table()
     base = train.method_config(method)
     arms = {
         f"g1 from keypoints, {images_per_step} image(s) per step": ({"point_sums": False}, images_per_step, data),

@@ -62,11 +62,8 @@ def test_steps_from_point_sums_equal_steps_from_keypoints(trainable, kind):
     # g1 sums then maps linearly: its sum taken once per map gives a step the same losses and
     # gradients as the sampled keypoints do, for every g2, through DGL's kNN block (a graph without
     # a kNN table) and through the table (forward_table, projecting after g2's aggregation)
-    import dataclasses
-
     data = train.SliceData.load(trainable)
-    no_table = dataclasses.replace(data)
-    no_table.scoring = {**data.scoring, "knn": None}
+    no_table = data.without_knn_table()
     images = np.arange(0, data.g.num_nodes("image"), 3)
     runs = []
     for point_sums, d in ((False, data), (True, no_table), (True, data)):
@@ -88,8 +85,8 @@ def test_steps_from_point_sums_equal_steps_from_keypoints(trainable, kind):
         block = sampler.sample_blocks(data.point_sampler, data.g, {"image": torch.tensor([2], dtype=data.g.idtype)})[0]
         points = block.dstnodes["point"].data[dgl.NID]
         reference = net.forward_sums(block, data.desc_sum[block.srcnodes["point"].data[dgl.NID]])
-        sources, nbr = torch.unique(data.scoring["knn"][points], return_inverse=True)
-        table = net.forward_table(data.desc_sum[sources], nbr, torch.searchsorted(sources, points))
+        sources, nbr, dst = model.knn_rows(data.scoring["knn"], points)
+        table = net.forward_table(data.desc_sum[sources], nbr, dst)
     assert len(points) > 20 and reference.std() > 1e-4
     torch.testing.assert_close(table, reference, rtol=0, atol=1e-6)
 
