@@ -89,7 +89,7 @@ def _header(at, unit):
     return ["| method | " + " | ".join(cols) + " |", "|---" * (len(cols) + 1) + "|"]
 
 
-def markdown(records, methods=None, paper=None, setting="synthetic"):
+def markdown(records, methods=None, paper=None, setting="synthetic", training=None):
     """table1.md's lines: the measured table, the paper's, and where their orderings agree."""
     paper = paper or read_paper()
     at = sizes(records, paper)
@@ -144,7 +144,7 @@ def markdown(records, methods=None, paper=None, setting="synthetic"):
     lines += claims(got, paper, present) + [""]
     lines += ["", "# Orderings, measured against the paper", ""]
     lines += comparison(got, paper, present) + [""]
-    lines += paragraphs(got, paper, present, at, setting)
+    lines += paragraphs(got, paper, present, at, setting, training)
     return lines, at, got
 
 
@@ -261,11 +261,8 @@ def comparison(got, paper, present):
 
 
 # Where the benchmark differs from the paper's, whatever the numbers (docs/synthetic-world.md).
-TRAINING = (
-    "the GNN rows are trained as experiments/gnn_study.py's study settings say (batched steps, fewer epochs, L_KC"
-    " weighted), not with the paper's one image per step for 20 epochs (but the row of the paper's training"
-    " settings, where there is one), and recall comes from this package's fast localizer (pycolmap's RANSAC)."
-)
+LOCALIZER = "recall comes from this package's fast localizer (pycolmap's RANSAC)."
+PAPER_TRAINING = (1, 20, 1.0)  # one map image per step, 20 epochs, L_KC weighted 1 (the paper's Sec. 4)
 SETTING = {
     "synthetic": (
         "The measured rows come from this run's synthetic world, not from CMU: its slices are a fraction of a CMU"
@@ -273,20 +270,49 @@ SETTING = {
         " appearance plus noise, not R2D2 on real images), its seasonal change follows per-class rules (facades and"
         " poles stay, foliage changes texture every season and is mostly gone in winter, parked cars last one"
         " session, ground is ambiguous), its map points are the mapping points detected at least twice (not a COLMAP"
-        " triangulation), retrieval uses synthetic global features; " + TRAINING + " Agreement in ordering is the"
+        " triangulation), retrieval uses synthetic global features; {training} Agreement in ordering is the"
         " test that carries over; the absolute recalls do not."
     ),
     "cmu": (
         "The measured rows come from Extended CMU Seasons slices, as the paper's, with this package's pipeline: the"
         " local and global features the data folder holds, sessions taken as UTC capture days, the map triangulated by"
-        " COLMAP from retrieval pairs, only the slices of this run; " + TRAINING
+        " COLMAP from retrieval pairs, only the slices of this run; {training}"
     ),
 }
 
 
-def paragraphs(got, paper, present, at, setting="synthetic"):
-    """One paragraph of facts per row: its measured range, rank, ordering against ILP(map), the paper."""
-    lines = ["# Row by row", "", SETTING[setting], ""]
+def training_settings(run):
+    """``{method: (images per step, epochs, L_KC weight)}`` of the run's trainings (their config.json)."""
+    found = {}
+    for path in sorted(Path(run).glob("train/*-s*/config.json")):
+        conf = json.loads(path.read_text())["config"]
+        method = path.parent.name.rsplit("-s", 1)[0]
+        found[method] = (conf["images_per_step"], conf["epochs"], conf["loss"]["kc_weight"])
+    return found
+
+
+def training_sentence(settings):
+    """What the GNN rows were trained with, by setting, against the paper's; then the localizer."""
+    if not settings:
+        return LOCALIZER[0].upper() + LOCALIZER[1:]
+    groups = {}
+    for method, s in settings.items():
+        groups.setdefault(s, []).append(ROWS.get(method, method))
+    parts = [
+        f"{', '.join(rows)}: {b} image{'s' * (b > 1)} per step, {e} epochs, L_KC weighted {w:g}"
+        + (" (the paper's settings)" if (b, e, w) == PAPER_TRAINING else "")
+        for (b, e, w), rows in sorted(groups.items())
+    ]
+    return (
+        "the GNN rows are trained as each training's config.json says (" + "; ".join(parts) + "; the paper: one"
+        " image per step, 20 epochs, L_KC weighted 1), and " + LOCALIZER
+    )
+
+
+def paragraphs(got, paper, present, at, setting="synthetic", training=None):
+    """One paragraph of facts per row: its measured range, rank, ordering against ILP(map), the paper
+    (``training``: ``training_settings`` of the run)."""
+    lines = ["# Row by row", "", SETTING[setting].format(training=training_sentence(training or {})), ""]
     k0 = KEYS[0]
     for m in present:
         mean = {k: got[k][m][0] for k in KEYS}
@@ -334,7 +360,7 @@ def main(run, methods=None, setting=None):
     run = Path(run)
     records = json.loads((run / "results.json").read_text())
     setting = setting or ("synthetic" if (run / "world" / "world.json").is_file() else "cmu")
-    lines, at, got = markdown(records, methods, setting=setting)
+    lines, at, got = markdown(records, methods, setting=setting, training=training_settings(run))
     (run / "table1.md").write_text("\n".join(lines) + "\n")
     summary = {k: {m: dict(mean=v[0].tolist(), spread=v[1].tolist(), seeds=v[2]) for m, v in d.items()}
                for k, d in got.items()}  # fmt: skip

@@ -108,3 +108,19 @@ def test_the_papers_settings_row_is_set_beside_the_papers_gatconv_row(paper_numb
     assert [c.strip() for c in row.split("|")[2:-1]] == ["-0.020"] * 12
     measured = section(lines, "# Table 1, measured")
     assert sum(x.startswith(f"| {table1.ROWS['gat-sum-paper']} |") for x in measured) == 1
+
+
+def test_row_by_row_names_the_settings_each_training_used(tmp_path, paper_numbers):
+    for name, conf in (("gat-sum-s0", (1, 20, 1.0)), ("gat-sum-s1", (1, 20, 1.0)), ("sage-s0", (128, 10, 0.001))):
+        (tmp_path / "train" / name).mkdir(parents=True)
+        doc = {"config": {"images_per_step": conf[0], "epochs": conf[1], "loss": {"kc_weight": conf[2]}}}
+        (tmp_path / "train" / name / "config.json").write_text(json.dumps(doc))
+    settings = table1.training_settings(tmp_path)
+    assert settings == {"gat-sum": (1, 20, 1.0), "sage": (128, 10, 0.001)}
+    lines, _, _ = table1.markdown(records_from(paper_numbers["table1"]["rows"]), training=settings)
+    text = lines[lines.index("# Row by row") + 2]
+    assert "GATConv: 1 image per step, 20 epochs, L_KC weighted 1 (the paper's settings)" in text
+    assert "SAGEConv: 128 images per step, 10 epochs, L_KC weighted 0.001;" in text
+    bare_lines = table1.markdown(records_from(paper_numbers["table1"]["rows"]))[0]
+    bare = bare_lines[bare_lines.index("# Row by row") + 2]
+    assert "batched" not in bare and "config.json" not in bare and "fast localizer" in bare
