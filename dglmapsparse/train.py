@@ -16,7 +16,7 @@ metrics so far), ``best.pt``, ``metrics.json`` and ``training.png``. ``--resume`
 the last checkpoint to the same weights an uninterrupted run reaches: nothing random is drawn
 outside the per-epoch seeded image order and the initial weights.
 
-May import: checkpoint, config, evaluate, graph, io_utils, kapture_io, labels, losses, model, sampler, score,
+May import: checkpoint, config, evaluate, graph, io_utils, kapture_io, labels, localize, losses, model, sampler, score,
 select_points, sparsify.
 """
 
@@ -73,6 +73,8 @@ class TrainConfig:
     # observations): epochs compared at equal map size, as Table 1 compares methods
     val_kpts_fraction: float = 0.0
     val_threshold: str = "mean"  # a recall key of evaluate.THRESHOLDS, or "mean" of the three
+    # the validation localizer's PnP RANSAC (localize.RANSACS); the test evaluations keep pycolmap's
+    val_ransac: str = "pycolmap"
     # True: g1 from each point's sum of keypoint descriptors, taken once per map, not from the sampled
     # keypoints at every step, and g2 on the graph's kNN table (model.forward_table): the same
     # equations, 2.7x quicker one-image steps on `dense` (experiments/bench_training.py, docs/gnn.md)
@@ -213,6 +215,7 @@ def validate(model, inputs, val: Validation, conf: TrainConfig, seed, n_obs=None
     """Recall of the validation queries on the validation map sparsified by the model's scores
     (``n_obs``: observations per point, for ``val_kpts_fraction``)."""
     from . import evaluate, sparsify
+    from .localize import LocalizeConfig
     from .score import score_inputs
     from .select_points import gnn_selection, points_for_kpts
 
@@ -226,7 +229,10 @@ def validate(model, inputs, val: Validation, conf: TrainConfig, seed, n_obs=None
         tmp = Path(tmp)
         sparsify.write_selection(tmp / "selection.json", sel)
         sparsify.main(val.map, tmp / "selection.json", tmp / "map")
-        rec = evaluate.main(tmp / "map", val.query, val.pairs, tmp / "eval", sensors=val.sensors)
+        rec = evaluate.main(
+            tmp / "map", val.query, val.pairs, tmp / "eval", conf=LocalizeConfig(ransac=conf.val_ransac),
+            sensors=val.sensors,
+        )  # fmt: skip
     recall = dict(rec["recall"])
     recall["mean"] = float(np.mean(list(recall.values())))
     return dict(recall=recall, n_kpts=rec["n_kpts"], n_points=n, n_above=int((scores > 0.1).sum()))
@@ -259,6 +265,10 @@ def main(graphs, out, val: Validation, conf: Optional[TrainConfig] = None, seed=
 
     if conf.val_threshold not in (*THRESHOLDS, "mean"):
         raise InputError("--config", f"val_threshold {conf.val_threshold!r}: one of {', '.join(THRESHOLDS)} or mean")
+    from .localize import RANSACS
+
+    if conf.val_ransac not in RANSACS:
+        raise InputError("--config", f"val_ransac {conf.val_ransac!r}: one of {', '.join(RANSACS)}")
     slices = [SliceData.load(p) for p in graphs]
     in_width = int(slices[0].g.nodes["keypoint"].data["desc"].shape[1])
     for d in slices[1:]:

@@ -49,7 +49,7 @@ STUDY_CONFIGS = {
     "dense": {"val_kpts_fraction": SMALLEST_TABLE1_FRACTION, "point_sums": True},
 }
 # how the study validates and computes, not what the model learns: the paper's-settings rows take these too
-RUN_FIELDS = ("val_budget", "val_kpts_fraction", "val_threshold", "point_sums")
+RUN_FIELDS = ("val_budget", "val_kpts_fraction", "val_threshold", "val_ransac", "point_sums")
 
 
 def preset_config(preset=None):

@@ -330,6 +330,20 @@ def test_validation_at_a_fraction_of_the_maps_kpts(trainable, val, tmp_path):
         train.main([trainable], tmp_path / "bad", val, quick_conf(val_kpts_fraction=2.0), seed=0, progress=False)
 
 
+def test_validation_localizes_with_the_configured_ransac(trainable, val, tmp_path, monkeypatch):
+    from dglmapsparse import evaluate
+
+    seen, real = [], evaluate.main
+    monkeypatch.setattr(evaluate, "main", lambda *a, **k: seen.append(k["conf"].ransac) or real(*a, **k))
+    for ransac in ("pycolmap", "poselib"):
+        metrics, _ = train.main([trainable], tmp_path / ransac, val, quick_conf(epochs=1, val_ransac=ransac), seed=0,
+                                progress=False)  # fmt: skip
+        assert seen[-1] == ransac and 0 <= metrics[0]["val_recall"]["mean"] <= 1
+    with pytest.raises(InputError, match="val_ransac"):
+        train.main([trainable], tmp_path / "bad", val, quick_conf(val_ransac="opencv"), seed=0, progress=False)
+    assert not (tmp_path / "bad").exists() or not any((tmp_path / "bad").iterdir())
+
+
 def test_covisible_steps_visit_every_image_once_with_its_most_covisible(trainable):
     data = train.SliceData.load(trainable)
     cov = data.covisibility.toarray()
