@@ -3,7 +3,8 @@ al. 2013), for a binary visibility matrix A (images × points):
 
     minimize  qᵀx + λ·1ᵀζ   subject to   A x + ζ ≥ b·1,   Σ x = n_desired,   x ∈ {0,1}^N_p,  ζ ≥ 0
 
-with q_i = max_j c_j − c_i, c_i the number of images that see point i. ζ is declared continuous:
+with q_i = max_j c_j − c_i, c_i the number of images that see point i (or any per-point weight in
+place of c: a GNN's scores for the selection rule ``cover``). ζ is declared continuous:
 for binary x and integer A, b the optimal ζ_l = max(0, b − A_l x) is an integer anyway, and the
 MIP the solvers see is smaller. Images that see no point are dropped (their ζ_l = b whatever x is,
 a constant λ·b each): ``KCoverResult.info["n_images_without_points"]`` counts them.
@@ -94,11 +95,18 @@ def binarized(a):
     return a
 
 
-def objective(a, x_points, conf: KCoverConfig):
+def point_costs(a, weights=None):
+    """q = max(w) − w: w the points' observation counts c (the paper's ILP) or given ``weights``."""
+    w = np.asarray(a.sum(axis=0)).ravel() if weights is None else np.asarray(weights, dtype=np.float64)
+    if w.shape != (a.shape[1],) or not np.isfinite(w).all():
+        raise InputError("weights", f"need {a.shape[1]} finite weights, one per point (got shape {w.shape})")
+    return w.max() - w
+
+
+def objective(a, x_points, conf: KCoverConfig, weights=None):
     """qᵀx + λ·Σ max(0, b − A x) of a selection, over the images that see some point."""
     a = binarized(a)
-    c = np.asarray(a.sum(axis=0)).ravel()
-    q = c.max() - c
+    q = point_costs(a, weights)
     x = np.zeros(a.shape[1])
     x[x_points] = 1.0
     covered = a @ x
@@ -122,9 +130,10 @@ def _check(a, n_desired, conf):
         raise InputError("--time-limit", f"must be positive (got {conf.time_limit})")
 
 
-def solve(a, n_desired, conf: KCoverConfig = None) -> KCoverResult:
+def solve(a, n_desired, conf: KCoverConfig = None, weights=None) -> KCoverResult:
     """Select ``n_desired`` points of the visibility matrix ``a`` (images × points): any nonzero
-    entry means "the image sees the point" (a count matrix is binarized, as c counts images)."""
+    entry means "the image sees the point" (a count matrix is binarized, as c counts images).
+    ``weights``: per point, in place of c in q = max − c (a GNN's scores: selection rule ``cover``)."""
     conf = conf or KCoverConfig()
     a = binarized(a)
     _check(a, n_desired, conf)
@@ -133,11 +142,10 @@ def solve(a, n_desired, conf: KCoverConfig = None) -> KCoverResult:
     if dropped:
         logger.info("K-Cover: %d image(s) see no point; dropped (each adds the constant λ·b)", dropped)
     a = a[seen]
-    c = np.asarray(a.sum(axis=0)).ravel()
-    q = c.max() - c
+    q = point_costs(a, weights)
     solver = {"cbc": _solve_cbc, "highs": _solve_highs, "lp-round": _solve_lp_round}[conf.solver]
     res = solver(a, q, n_desired, conf)
-    res.objective = objective(a, res.points, conf)  # recomputed: the same for every solver
+    res.objective = objective(a, res.points, conf, weights)  # recomputed: the same for every solver
     res.bound = min(res.bound, res.objective)
     res.info.update(n_images=int(a.shape[0]), n_points=int(a.shape[1]), n_images_without_points=dropped)
     res.info.update(b=conf.b, slack_weight=conf.slack_weight, time_limit=conf.time_limit)

@@ -6,7 +6,11 @@ on the map's own visibility (which map images observe which points) — the clas
 ``test``: the inlier 2D-3D matches of the test queries localized on the full map, stored in the
 graph folder by ``graph --queries test=...``) — the unreachable ideal of Table 1. ``gnn``: the
 paper's rule on a trained GNN's scores (``--scores``, from ``dglmapsparse score``): points drawn at
-random among those scoring above 0.1, topped up at random from the rest if they are too few. The
+random among those scoring above 0.1, topped up at random from the rest if they are too few
+(``--rule paper``). Rules beyond the paper's on the same scores: ``cover``, the K-Cover ILP on
+the map's visibility with each point weighted by its score instead of its observation count
+(``--solver``, ``--b`` as for ilp-map); ``top``, the highest-scoring points after a per-image
+floor: every map image keeps its ``--floor`` best points, or as many as fit n_desired. The
 output is a selection file for ``sparsify``; its ``info`` holds the K-Cover objective of the
 selection on the map's visibility (every method, so they compare) and the ILP solver's status,
 bound and gap.
@@ -29,7 +33,9 @@ from .sparsify import Selection, write_selection
 logger = logging.getLogger(__name__)
 
 METHODS = ("random", "ilp-map", "ilp-query", "gnn")
+RULES = ("paper", "cover", "top")  # how ``gnn`` selects from the scores; the paper's is the default
 GNN_THRESHOLD = 0.1  # the paper's
+TOP_FLOOR = 30  # ``top``: points each map image keeps before the rest go by score (K-Cover's b)
 
 
 def map_visibility(g):
@@ -45,8 +51,8 @@ def query_visibility(graph_dir, name, n_points):
     return kcover.visibility_matrix(q["image"], q["point"], len(q["image_names"]), n_points)
 
 
-def solve_kcover(a, n_desired, conf, what):
-    res = kcover.solve(a, n_desired, conf)
+def solve_kcover(a, n_desired, conf, what, weights=None):
+    res = kcover.solve(a, n_desired, conf, weights)
     info = dict(
         solver=res.solver, status=res.status, objective=res.objective, bound=res.bound, gap=res.gap,
         build_seconds=round(res.build_seconds, 3), solve_seconds=round(res.solve_seconds, 3), visibility=what,
@@ -86,16 +92,50 @@ def points_for_kpts(scores, n_obs, kpts, seed, threshold=GNN_THRESHOLD):
     return lo
 
 
+def best_rank(visibility, scores):
+    """Per point, its best rank by score among the points of any map image that sees it (0: some
+    image's highest; ties by point id), and the number of images that see it at all (rank −1 for none)."""
+    a = visibility.tocsr()
+    image = np.repeat(np.arange(a.shape[0]), np.diff(a.indptr))
+    order = np.lexsort((a.indices, -np.asarray(scores)[a.indices], image))  # by image, score down, id
+    rank = np.arange(a.nnz) - a.indptr[image[order]]
+    best = np.full(a.shape[1], np.iinfo(np.int64).max)
+    np.minimum.at(best, a.indices[order], rank)
+    best[best == np.iinfo(np.int64).max] = -1
+    return best
+
+
+def top_points(scores, visibility, n_desired, floor=TOP_FLOOR):
+    """(points, floor used): every map image's ``f`` highest-scoring points, ``f`` the largest up to
+    ``floor`` whose union fits ``n_desired`` (0 where not even one per image fits), then the
+    highest-scoring others up to ``n_desired`` (ties by point id); no randomness."""
+    best = best_rank(visibility, scores)
+    seen = best[best >= 0]
+    fits = [f for f in range(1, floor + 1) if (seen < f).sum() <= n_desired]
+    f = max(fits, default=0)
+    kept = np.flatnonzero((best >= 0) & (best < f))
+    rest = np.setdiff1d(np.arange(len(scores)), kept)
+    rest = rest[np.lexsort((rest, -np.asarray(scores)[rest]))][: n_desired - len(kept)]
+    return np.sort(np.r_[kept, rest]), f
+
+
 def gnn_selection(scores, n_desired, seed, threshold=GNN_THRESHOLD):
     points = gnn_points(scores, n_desired, seed, threshold)
     info = dict(threshold=threshold, n_above=int((scores > threshold).sum()))
     return Selection(points, "gnn", n_desired, seed, len(scores), info)
 
 
-def select(method, graph_dir, n_desired, conf=None, seed=0, queries="test", scores=None):
-    """A ``Selection`` of ``n_desired`` points of the graph's map by ``method``."""
+def select(method, graph_dir, n_desired, conf=None, seed=0, queries="test", scores=None, rule="paper",
+           floor=TOP_FLOOR):  # fmt: skip
+    """A ``Selection`` of ``n_desired`` points of the graph's map by ``method`` (``gnn``: by ``rule``)."""
     if method not in METHODS:
         raise InputError("--method", f"{method!r}: choose from {METHODS}")
+    if rule not in RULES:
+        raise InputError("--rule", f"{rule!r}: choose from {RULES}")
+    if rule != "paper" and method != "gnn":
+        raise InputError("--rule", f"selects from a GNN's scores: use it with --method gnn, not {method}")
+    if floor < 0:
+        raise InputError("--floor", f"must be 0 or more (got {floor})")
     conf = conf or kcover.KCoverConfig()
     g, meta = load_graph(graph_dir)
     n_p = g.num_nodes("point")
@@ -117,8 +157,18 @@ def select(method, graph_dir, n_desired, conf=None, seed=0, queries="test", scor
         if (ours and theirs and ours != theirs) or (not (ours and theirs) and scores_info.get("map") not in (
                 None, meta["map"])):  # fmt: skip
             raise InputError(scores, f"scores the map {scores_info.get('map')}, not this graph's {meta['map']}")
-        sel = gnn_selection(values, n_desired, seed)
-        points, info = sel.points, dict(scores=str(scores), **sel.info)
+        if rule == "paper":
+            sel = gnn_selection(values, n_desired, seed)
+            points, info = sel.points, dict(scores=str(scores), **sel.info)
+        elif rule == "top":
+            points, used = top_points(values, visibility, n_desired, floor)
+            info = dict(scores=str(scores), floor=used, floor_asked=floor)
+        else:
+            # scores in [0, 1] scaled to the counts' range, so λ and the MIP gap weigh as in ilp-map's problem
+            counts = np.asarray(visibility.sum(axis=0)).ravel()
+            points, info = solve_kcover(visibility, n_desired, conf, "map", weights=values * max(counts.max(), 1))
+            info["scores"] = str(scores)
+        info["rule"] = rule
     elif method == "ilp-map":
         points, info = solve_kcover(visibility, n_desired, conf, "map")
     else:
@@ -131,8 +181,9 @@ def select(method, graph_dir, n_desired, conf=None, seed=0, queries="test", scor
     return Selection(np.sort(points), method, n_desired, seed, n_p, info, meta.get("map_fingerprint"))
 
 
-def main(method, graph_dir, n_desired, out, conf=None, seed=0, queries="test", scores=None):
-    sel = select(method, graph_dir, n_desired, conf, seed, queries, scores)
+def main(method, graph_dir, n_desired, out, conf=None, seed=0, queries="test", scores=None, rule="paper",
+         floor=TOP_FLOOR):  # fmt: skip
+    sel = select(method, graph_dir, n_desired, conf, seed, queries, scores, rule, floor)
     write_selection(out, sel)
     extra = ""
     if "objective" in sel.info:
@@ -163,8 +214,12 @@ def add_arguments(parser: argparse.ArgumentParser):
     parser.add_argument("--seed", type=int, default=0, help="random's seed (recorded for every method)")
     parser.add_argument("--queries", default="test", help="ilp-query: the graph's localized query set")
     parser.add_argument("--scores", help="gnn: scores file of `dglmapsparse score`")
+    parser.add_argument("--rule", choices=RULES, default="paper", help="gnn: how the scores select (default: the"
+                        " paper's: random above 0.1)")  # fmt: skip
+    parser.add_argument("--floor", type=int, default=TOP_FLOOR, help="gnn --rule top: points each map image keeps")
     parser.add_argument("--out", required=True, help="output selection file (JSON)")
 
 
 def run(args):
-    main(args.method, args.graph, args.n_desired, args.out, kcover_config(args), args.seed, args.queries, args.scores)
+    main(args.method, args.graph, args.n_desired, args.out, kcover_config(args), args.seed, args.queries, args.scores,
+         args.rule, args.floor)  # fmt: skip
