@@ -132,15 +132,19 @@ def plot(records, png):
     keys = list(evaluate.THRESHOLDS)
     fig, axes = plt.subplots(1, len(keys), figsize=(5 * len(keys), 4), sharey=True)
     methods = sorted({r["method"] for r in records if r["method"] != "full"})
-    colours = dict(zip(methods, plt.rcParams["axes.prop_cycle"].by_key()["color"]))
+    cycle = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    # more methods than colours: the colours repeat with dashed lines
+    colours = {m: cycle[i % len(cycle)] for i, m in enumerate(methods)}
+    styles = {m: "o-" if i < len(cycle) else "o--" for i, m in enumerate(methods)}
     for ax, key in zip(axes, keys):
         for (method, sl, seed), rs in _curves(records).items():
             if method == "full":
                 ax.scatter([r["n_kpts"] for r in rs], [r["recall"][key] for r in rs], marker="*", c="k", s=60)
                 continue
             rs = sorted(rs, key=lambda r: r["n_kpts"])
-            ax.plot([r["n_kpts"] for r in rs], [r["recall"][key] for r in rs], "o-", c=colours[method], alpha=0.7,
-                    label=method if (sl, seed) == _first(records, method) else None)  # fmt: skip
+            label = method if (sl, seed) == _first(records, method) else None
+            xy = [r["n_kpts"] for r in rs], [r["recall"][key] for r in rs]
+            ax.plot(*xy, styles[method], c=colours[method], alpha=0.7, label=label)
         ax.set_xscale("log")
         ax.set_xlabel("map size (#kpts)")
         ax.set_title(f"recall {key.replace('_', ', ').replace('m,', ' m,').replace('deg', '°')}")

@@ -23,7 +23,10 @@ from dglmapsparse import config, evaluate, score, select_points, sparsify, train
 # epochs, L = L_BCE + L_KC), its own row beside the study's gat-sum; only how it validates (the
 # paper does not say at what map size) and how it computes (RUN_FIELDS) are the study's.
 PAPER_SETTINGS = {"gat-sum-paper": "gat-sum"}
-METHODS = tuple(train.METHODS) + tuple(PAPER_SETTINGS)
+# Rows beyond the paper: the trained gat-sum's scores (same models, no retraining) selected by
+# another rule (select_points.RULES) than the paper's
+RULE_ROWS = {f"gat-sum+{rule}": ("gat-sum", rule) for rule in select_points.RULES if rule != "paper"}
+METHODS = tuple(train.METHODS) + tuple(PAPER_SETTINGS) + tuple(RULE_ROWS)
 
 # What the study changes from the paper's TrainConfig, and why (docs/gnn.md):
 # - 128 images per step and 10 epochs: an epoch of one-image steps takes 35 s on a small world
@@ -60,6 +63,7 @@ def preset_config(preset=None):
 def study_config(method, overrides=None, preset=None):
     """``method``'s TrainConfig in the study on ``preset``: the preset's study settings, or for
     the paper's-settings rows the paper's own with the study's ``RUN_FIELDS``; then ``overrides``."""
+    method = RULE_ROWS.get(method, (method,))[0]  # a rule row trains as its method does
     study = preset_config(preset)
     if method in PAPER_SETTINGS:
         conf = train.method_config(PAPER_SETTINGS[method])
@@ -76,6 +80,11 @@ def validation(out, world, slices, val_slice=None, cameras=CAMERAS):
     s = world / name
     return train.Validation(str(out / "graphs" / name), str(s / "map"), str(s / "query"),
                             str(s / "pairs_query_map.txt"), sensors)  # fmt: skip
+
+
+def trained_and_rule(method):
+    """(the method whose model scores, the selection rule) of a study row."""
+    return RULE_ROWS.get(method, (method, "paper"))
 
 
 def train_method(out, world, slices, method, seed, overrides, timings, val_slice=None, cameras=CAMERAS, preset=None):
@@ -97,31 +106,36 @@ def train_method(out, world, slices, method, seed, overrides, timings, val_slice
     return folder / "best.pt"
 
 
-def evaluate_method(out, slice_dir, name, method, seed, checkpoint, budgets, timings, camera=CAMERAS[1]):
+def evaluate_method(out, slice_dir, name, method, seed, checkpoint, budgets, timings, camera=CAMERAS[1], ilp=None):
+    """Score ``name`` with ``checkpoint``, select every budget by the row's rule (``ilp``: the
+    K-Cover solver of ``cover``), sparsify and evaluate."""
     gdir = out / "graphs" / name
-    scores_path = out / "scores" / name / f"{method}-s{seed}.npz"
-    stage(f"score {name} {method} s{seed}", scores_path, lambda: score.main(gdir, checkpoint, scores_path), timings)
+    trained, rule = trained_and_rule(method)
+    scores_path = out / "scores" / name / f"{trained}-s{seed}.npz"
+    stage(f"score {name} {trained} s{seed}", scores_path, lambda: score.main(gdir, checkpoint, scores_path), timings)
     for budget in budgets:
         tag = f"{method}-{budget}-s{seed}"
         if (out / "evals" / name / tag).exists():
             continue
-        sel = select_points.select("gnn", gdir, budget, seed=seed, scores=scores_path)
-        sel.method = method  # the study's row name; the rule is the paper's
+        sel = select_points.select("gnn", gdir, budget, ilp, seed=seed, scores=scores_path, rule=rule)
+        sel.method = method  # the study's row name; sel.info["rule"] says how it selected
         sel_path = out / "selections" / name / f"{tag}.json"
         sparsify.write_selection(sel_path, sel)
         sparsify_evaluate(out, slice_dir, name, tag, sel_path, timings, camera)
 
 
 def run(out: Path, world: Path, slices, methods, budgets, seeds, overrides=None, timings=None, val_slice=None,
-        cameras=CAMERAS, preset=None):  # fmt: skip
-    """Every GNN method × seed: train once (with ``preset``'s study settings), then evaluate on each test slice."""
+        cameras=CAMERAS, preset=None, ilp=None):  # fmt: skip
+    """Every GNN method × seed: train once (with ``preset``'s study settings; a rule row reuses its
+    trained method's model and scores), then evaluate on each test slice."""
     timings = {} if timings is None else timings
     test = [name for name in slices if name != val_slice]
     for method in methods:
+        trained = trained_and_rule(method)[0]
         for seed in seeds:
-            checkpoint = train_method(out, world, slices, method, seed, overrides, timings, val_slice, cameras, preset)
+            checkpoint = train_method(out, world, slices, trained, seed, overrides, timings, val_slice, cameras, preset)
             for name in test:
-                evaluate_method(out, world / name, name, method, seed, checkpoint, budgets, timings, cameras[1])
+                evaluate_method(out, world / name, name, method, seed, checkpoint, budgets, timings, cameras[1], ilp)
     shutil.rmtree(out / "tmp", ignore_errors=True)
     return timings
 

@@ -52,7 +52,7 @@ ROOT = Path(__file__).resolve().parents[1]
 BASELINES = ("random", "ilp-map", "ilp-query")
 METHODS = BASELINES + gnn_study.METHODS
 DEFAULT_METHODS = BASELINES + ("gat-sum",)
-ALL = tuple(m for m in METHODS if m not in gnn_study.PAPER_SETTINGS)
+ALL = tuple(m for m in METHODS if m not in gnn_study.PAPER_SETTINGS and m not in gnn_study.RULE_ROWS)
 # Each preset's budgets reach down to the smallest Table 1 size (3 × 10⁴ of 2.8 × 10⁶ kpts) for every method;
 # dense's reach past the largest (2 × 10⁵: ≈ 64,600 kpts) too: 10,000 of gat-sum's points keep 63,600-65,000
 # kpts (world seed 0, slice1), Random's 69,000, too near it for every slice and seed
@@ -77,7 +77,9 @@ def study(out, world, slices, methods, budgets, seeds, train_overrides, ilp, tim
     gnn = [m for m in methods if m in gnn_study.METHODS]
     baselines.run(out, world, slices, base, budgets, seeds, ilp, timings, val_slice, cameras)
     if gnn:
-        gnn_study.run(out, world, slices, gnn, budgets, seeds, train_overrides, timings, val_slice, cameras, preset)
+        gnn_study.run(
+            out, world, slices, gnn, budgets, seeds, train_overrides, timings, val_slice, cameras, preset, ilp
+        )
     records = baselines.collect(out)
     baselines.plot(records, out / "recall_vs_kpts.png")
     test = sorted({r["slice"] for r in records})
@@ -344,7 +346,8 @@ def main(argv=None):
         out = (args.out or ROOT / "runs" / "samples").absolute()
         with locked_run(out):
             return samples.main(out)
-    methods = list(ALL) if args.table1 else args.methods or (list(ALL) if args.quick else list(DEFAULT_METHODS))
+    quick_methods = [*ALL, *gnn_study.RULE_ROWS]  # --quick: every row, the selection rules' too
+    methods = list(ALL) if args.table1 else args.methods or (quick_methods if args.quick else list(DEFAULT_METHODS))
     seeds = args.seeds or ([0] if args.quick else [0, 1, 2])
     preset = "tiny" if args.quick else args.preset
     try:

@@ -35,7 +35,10 @@ ROWS = {  # results.json method name: the paper's row label
     "gat-sum-kc-only": "GATConv (L_KC only)",
     "gat-mean": "GATConv, mean of heads (appendix)",
     "ilp-query": "ILP(query)",
+    "gat-sum+cover": "GATConv + cover (beyond the paper)",
+    "gat-sum+top": "GATConv + top (beyond the paper)",
 }
+RULES = {"gat-sum+cover": "gat-sum", "gat-sum+top": "gat-sum"}  # selection-rule rows: the row of the paper's rule
 # Rows measured against another row of the paper's table: gat-sum trained with the paper's own
 # settings is the paper's GATConv row as much as the study's gat-sum is.
 PAPER_ROW = {"gat-sum-paper": "gat-sum"}
@@ -142,6 +145,10 @@ def markdown(records, methods=None, paper=None, setting="synthetic", training=No
     lines += differences(got, paper, present) + [""]
     lines += ["", "# The paper's claims, measured", ""]
     lines += claims(got, paper, present) + [""]
+    rules = [m for m in present if m in RULES and RULES[m] in present]
+    if rules:
+        lines += ["", "# Selection rules against the paper's rule, per cell", ""]
+        lines += rule_ratios(got, rules, at) + [""]
     lines += ["", "# Orderings, measured against the paper", ""]
     lines += comparison(got, paper, present) + [""]
     lines += paragraphs(got, paper, present, at, setting, training)
@@ -165,6 +172,24 @@ def differences(got, paper, present):
             for j in range(4):
                 mean, theirs = got[k][m][0][j], row[k][j]
                 cells.append("–" if theirs is None or np.isnan(mean) else f"{round(mean - theirs, 3) + 0.0:+.3f}")
+        lines.append(f"| {ROWS[m]} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def rule_ratios(got, rules, at):
+    """Each rule row's mean recall over the paper's rule's (same models and seeds), per cell."""
+    lines = [
+        "Recall of the rule over the paper's rule (random above 0.1) on the same trained models; > 1: the rule"
+        " keeps the better map.",
+        "",
+        *_header(at, lambda x: f"{int(x):,}"),
+    ]
+    for m in rules:
+        cells = []
+        for k in KEYS:
+            for j in range(len(at)):
+                ours, base = got[k][m][0][j], got[k][RULES[m]][0][j]
+                cells.append("–" if np.isnan(ours) or np.isnan(base) or base <= 0 else f"{ours / base:.2f}")
         lines.append(f"| {ROWS[m]} | " + " | ".join(cells) + " |")
     return lines
 
