@@ -94,7 +94,7 @@ def points_for_kpts(scores, n_obs, kpts, seed, threshold=GNN_THRESHOLD):
 
 def best_rank(visibility, scores):
     """Per point, its best rank by score among the points of any map image that sees it (0: some
-    image's highest; ties by point id), and the number of images that see it at all (rank −1 for none)."""
+    image's highest; ties by point id); −1 for a point no map image sees."""
     a = visibility.tocsr()
     image = np.repeat(np.arange(a.shape[0]), np.diff(a.indptr))
     order = np.lexsort((a.indices, -np.asarray(scores)[a.indices], image))  # by image, score down, id

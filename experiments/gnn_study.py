@@ -63,7 +63,7 @@ def preset_config(preset=None):
 def study_config(method, overrides=None, preset=None):
     """``method``'s TrainConfig in the study on ``preset``: the preset's study settings, or for
     the paper's-settings rows the paper's own with the study's ``RUN_FIELDS``; then ``overrides``."""
-    method = RULE_ROWS.get(method, (method,))[0]  # a rule row trains as its method does
+    method = trained_and_rule(method)[0]  # a rule row trains as its method does
     study = preset_config(preset)
     if method in PAPER_SETTINGS:
         conf = train.method_config(PAPER_SETTINGS[method])
