@@ -40,7 +40,9 @@ from .schema import (
     SPLITS,
     UNASSIGNED,
     VISIBILITY,
+    capture_dates_problem,
     scoring_inputs,
+    season_features,
 )
 
 logger = logging.getLogger(__name__)
@@ -116,6 +118,10 @@ def build_graph(kmap, queries: Optional[Dict[str, object]] = None, conf: Optiona
     g.nodes["keypoint"].data["image"] = t(obs.image)
     g.nodes["keypoint"].data["kp_index"] = t(obs.keypoint)
 
+    season_problem = capture_dates_problem(images.timestamp)
+    if season_problem is None:  # the map images' own dates only: the queries' never enter the graph
+        g.nodes["keypoint"].data["season"] = t(season_features(images.timestamp)[obs.image])
+
     g.nodes["point"].data["xyz"] = t(kmap.points_xyz)
     g.nodes["point"].data["n_obs"] = t(np.bincount(obs.point, minlength=n_p).astype(np.int64))
 
@@ -147,6 +153,8 @@ def build_graph(kmap, queries: Optional[Dict[str, object]] = None, conf: Optiona
         "session_names": images.session_names,
         "splits": list(SPLITS),
         "split_rules": list(splits or []),
+        # why the keypoints have no ``season`` input (schema.INPUTS), or None when they have one
+        "season_problem": season_problem and f"{kmap.path}/sensors/records_camera.txt: {season_problem}",
         "queries": {},
     }
     query_arrays = {}
@@ -251,7 +259,21 @@ def load_scoring_inputs(graph_dir):
         if table.shape[1] != meta["k"] + 1 or table.dtype.kind not in "iu" or (table.size and (
                 table.min() < 0 or table.max() >= len(desc_sum))):  # fmt: skip
             raise InputError(knn, f"not a kNN table of {len(desc_sum)} points and k+1 = {meta['k'] + 1} columns")
-    return {"desc_sum": torch.from_numpy(desc_sum), "knn": None if table is None else torch.from_numpy(table)}
+    season = Path(graph_dir) / SCORING_FILES["season_sum"]
+    season_sum = load_array(season, rows=len(desc_sum), what="points", ndim=2) if season.is_file() else None
+    return {
+        "desc_sum": torch.from_numpy(desc_sum),
+        "season_sum": None if season_sum is None else torch.from_numpy(season_sum),
+        "knn": None if table is None else torch.from_numpy(table),
+    }
+
+
+def require_inputs(graph_dir, names, meta=None):
+    """Refuse, naming why, a graph folder whose keypoints lack a model input in ``names``."""
+    meta = meta if meta is not None else load_meta(graph_dir)
+    if "season" in names and not (Path(graph_dir) / SCORING_FILES["season_sum"]).is_file():
+        why = meta.get("season_problem") or "the graph predates the season input: rebuild it"
+        raise InputError(graph_dir, f"no season input for a model of inputs {'+'.join(names)} ({why})")
 
 
 def load_query_arrays(graph_dir, name):

@@ -24,7 +24,17 @@ from typing import Tuple
 import torch
 from torch import nn
 
-from .schema import INPUTS, KNN, VISIBILITY, input_features, knn_table, scoring_inputs
+from .schema import (
+    DEFAULT_INPUTS,
+    INPUTS,
+    KNN,
+    VISIBILITY,
+    check_input_names,
+    input_features,
+    knn_table,
+    point_inputs,
+    scoring_inputs,
+)
 
 G2_KINDS = ("gat-sum", "gat-mean", "graphconv", "sage")
 
@@ -41,6 +51,9 @@ class ModelConfig:
     # g3: 64 -> 64 -> 32 -> 1, halving towards the scalar score.
     mlp_widths: Tuple[int, ...] = (64, 32)
     negative_slope: float = 0.1  # LeakyReLU(0.1), the paper's
+    # the keypoints' named features (schema.INPUTS) g1 reads, side by side: the paper's descriptors,
+    # or ("desc", "season") for the map images' day of the year as well (beyond the paper)
+    inputs: Tuple[str, ...] = DEFAULT_INPUTS
 
 
 class MapSparsifier(nn.Module):
@@ -51,6 +64,7 @@ class MapSparsifier(nn.Module):
         conf = conf or ModelConfig()
         if conf.g2 not in G2_KINDS:
             raise ValueError(f"g2 must be one of {G2_KINDS}, got {conf.g2!r}")
+        check_input_names(conf.inputs, "model.inputs")
         self.conf, self.in_width = conf, in_width
         self.act = nn.LeakyReLU(conf.negative_slope)
         # norm="none": a plain sum over the point's keypoints (the paper's sum aggregation)
@@ -139,11 +153,11 @@ def knn_rows(knn, points):
     return sources, nbr, torch.searchsorted(sources, torch.as_tensor(points))
 
 
-def blocks_input(g, blocks):
+def blocks_input(g, blocks, names=DEFAULT_INPUTS):
     """``input_features`` of blocks[0]'s source keypoints, the only input ``forward`` takes."""
     import dgl
 
-    return input_features(g, blocks[0].srcnodes["keypoint"].data[dgl.NID])
+    return input_features(g, blocks[0].srcnodes["keypoint"].data[dgl.NID], names)
 
 
 def scored_points(blocks):
@@ -168,7 +182,7 @@ def score_map_dgl(model, g):
     are the edges ``sampler.full_blocks`` would sample, in the graph's fixed order, without the
     cost of sampling them (0.8 s at the paper's slice size)."""
     model.eval()
-    return model([g, g], input_features(g, slice(None))).numpy()
+    return model([g, g], input_features(g, slice(None), model.conf.inputs)).numpy()
 
 
 def _neighbour_matrix(knn, values, heads=1):
@@ -237,10 +251,10 @@ def score_map(model, g):
     inputs = scoring_inputs(g)
     if inputs["knn"] is None:
         return score_map_dgl(model, g)
-    return score_points(model, inputs["desc_sum"], inputs["knn"])
+    return score_points(model, point_inputs(inputs, model.conf.inputs), inputs["knn"])
 
 
 __all__ = [
     "INPUTS", "G2_KINDS", "ModelConfig", "MapSparsifier", "build", "input_features", "knn_rows", "knn_table",
-    "score_map", "score_points", "scoring_inputs",
+    "point_inputs", "score_map", "score_points", "scoring_inputs",
 ]  # fmt: skip

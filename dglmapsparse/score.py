@@ -20,25 +20,27 @@ import numpy as np
 
 from .checkpoint import model_from_checkpoint
 from .devices import DEVICES, resolve_device
-from .graph import load_meta, load_scoring_inputs
+from .graph import load_meta, load_scoring_inputs, require_inputs
 from .io_utils import InputError, atomic_file, to_json
 
 SCORES_FORMAT = "dglmapsparse-scores/1"
 
 
-def score_inputs(model, inputs, checkpoint="--checkpoint", device="cpu"):
+def score_inputs(model, inputs, checkpoint="--checkpoint", device="cpu", graph="--graph"):
     """Every point's score from a map's ``scoring_inputs`` (see ``graph.load_scoring_inputs``), on
-    ``device``; ``checkpoint`` names the model's file in errors."""
-    from .model import score_points
+    ``device``; ``checkpoint`` and ``graph`` name the model's file and the map's folder in errors."""
+    from .model import point_inputs, score_points
 
-    n_points, width = inputs["desc_sum"].shape
+    x = point_inputs(inputs, model.conf.inputs, graph)
+    n_points, width = x.shape
     if n_points == 0:
-        raise InputError("--graph", "the map has no points to score")
+        raise InputError(graph, "the map has no points to score")
     if width != model.in_width:
-        raise InputError(checkpoint, f"a model of {model.in_width}-D descriptors; this map's are {width}-D")
+        names = "+".join(model.conf.inputs)
+        raise InputError(checkpoint, f"a model of {model.in_width}-D inputs ({names}); this map's are {width}-D")
     if inputs["knn"] is None:
-        raise InputError("--graph", "its kNN relation has not k+1 in-edges per point: rebuild it with `graph`")
-    return score_points(model, inputs["desc_sum"], inputs["knn"], device=device)
+        raise InputError(graph, "its kNN relation has not k+1 in-edges per point: rebuild it with `graph`")
+    return score_points(model, x, inputs["knn"], device=device)
 
 
 def write_scores(out, scores, info):
@@ -90,9 +92,10 @@ def main(graph_dir, checkpoint, out, device="auto"):
     device = resolve_device(device)
     model, doc = model_from_checkpoint(checkpoint)
     meta = load_meta(graph_dir)
+    require_inputs(graph_dir, model.conf.inputs, meta)
     inputs = load_scoring_inputs(graph_dir)  # not the heterograph: scoring reads no keypoint
     t = time.perf_counter()
-    scores = score_inputs(model, inputs, checkpoint, device)
+    scores = score_inputs(model, inputs, checkpoint, device, graph_dir)
     seconds = time.perf_counter() - t
     info = dict(graph=str(Path(graph_dir).absolute()), map=meta["map"], map_fingerprint=meta.get("map_fingerprint"),
                 checkpoint=str(Path(checkpoint).absolute()), epoch=doc["epoch"], n_map_points=len(scores),

@@ -37,11 +37,20 @@ import torch
 
 from . import config as config_mod
 from .checkpoint import checkpoint_doc, load_checkpoint, model_from_checkpoint, save_checkpoint
-from .graph import load_graph, load_meta, load_scoring_inputs
+from .graph import load_graph, load_meta, load_scoring_inputs, require_inputs
 from .io_utils import InputError, atomic_file, run_lock, to_json
 from .labels import load_labels
 from .losses import LossConfig, to_torch_sparse, total_loss, training_area
-from .model import ModelConfig, blocks_input, build, knn_rows, scored_points
+from .model import (
+    ModelConfig,
+    blocks_input,
+    build,
+    check_input_names,
+    input_features,
+    knn_rows,
+    point_inputs,
+    scored_points,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -53,6 +62,8 @@ METHODS = {
     "sage": {"model": {"g2": "sage"}},
     "gat-sum-bce-only": {"loss": {"terms": "bce-only"}},
     "gat-sum-kc-only": {"loss": {"terms": "kc-only"}},
+    # beyond the paper: each keypoint's map image's day of the year beside its descriptor
+    "gat-sum-time": {"model": {"inputs": ["desc", "season"]}},
 }
 
 
@@ -100,6 +111,7 @@ class SliceData:
     area: torch.Tensor
     sampler: object
     point_sampler: object  # the three hops after g1's, for ``point_sums``
+    _point_inputs: dict = field(default_factory=dict, repr=False)
 
     @classmethod
     def from_graph(cls, name, g, label):
@@ -120,13 +132,20 @@ class SliceData:
     def desc_sum(self):
         return self.scoring["desc_sum"]
 
+    def point_input(self, names):
+        """``point_sums``' input: each point's sum of its keypoints' named features (``names``)."""
+        names = tuple(names)
+        if names not in self._point_inputs:
+            self._point_inputs[names] = point_inputs(self.scoring, names, self.name)
+        return self._point_inputs[names]
+
     def without_knn_table(self):
         """The same slice as a graph without a kNN table sees it: ``point_sums`` steps then sample
         DGL's kNN block (the reference ``forward_table`` is tested and timed against)."""
         import dataclasses
 
         other = dataclasses.replace(self)
-        other.scoring = {**self.scoring, "knn": None}
+        other.scoring, other._point_inputs = {**self.scoring, "knn": None}, self._point_inputs
         return other
 
     @cached_property
@@ -151,17 +170,19 @@ def step_loss(model, data: SliceData, images, conf: TrainConfig, sample_seed=0):
         # the kNN block as rows of the graph's kNN table: no sampling, no DGL kernels (forward_table)
         points = np.unique(data.images_points[np.asarray(images)].indices)
         sources, nbr, dst = knn_rows(data.scoring["knn"], points)
-        s = model.forward_table(data.desc_sum[sources], nbr, dst)
+        s = model.forward_table(data.point_input(conf.model.inputs)[sources], nbr, dst)
     elif conf.point_sums:
         import dgl
 
         knn_block = sample_blocks(data.point_sampler, data.g, seeds, sample_seed)[0]
-        s = model.forward_sums(knn_block, data.desc_sum[knn_block.srcnodes["point"].data[dgl.NID]])
+        s = model.forward_sums(
+            knn_block, data.point_input(conf.model.inputs)[knn_block.srcnodes["point"].data[dgl.NID]]
+        )
         points = knn_block.dstnodes["point"].data[dgl.NID].numpy()
     else:
         blocks = sample_blocks(data.sampler, data.g, seeds, sample_seed)
         blocks = blocks[:2]  # g1 and g2; the last two hops only reach the seed images
-        s = model(blocks, blocks_input(data.g, blocks))
+        s = model(blocks, blocks_input(data.g, blocks, conf.model.inputs))
         points = scored_points(blocks).numpy()
     phi = to_torch_sparse(data.images_points[np.asarray(images)][:, points])
     return total_loss(s, data.label[points], data.area[points], phi, conf.loss)
@@ -269,11 +290,15 @@ def main(graphs, out, val: Validation, conf: Optional[TrainConfig] = None, seed=
 
     if conf.val_ransac not in RANSACS:
         raise InputError("--config", f"val_ransac {conf.val_ransac!r}: one of {', '.join(RANSACS)}")
+    names = check_input_names(conf.model.inputs, "--config model.inputs")
+    for graph_dir in (*graphs, val.graph):
+        require_inputs(graph_dir, names)
     slices = [SliceData.load(p) for p in graphs]
     in_width = int(slices[0].g.nodes["keypoint"].data["desc"].shape[1])
     for d in slices[1:]:
         if d.g.nodes["keypoint"].data["desc"].shape[1] != in_width:
             raise InputError(d.name, f"descriptors of another size than {slices[0].name}'s {in_width}")
+    in_width = int(input_features(slices[0].g, slice(0, 1), names).shape[1])  # the descriptors + any season
     val_inputs = load_scoring_inputs(val.graph)
     _check_validation_map(val)
     n_obs = None

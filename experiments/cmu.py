@@ -277,7 +277,7 @@ def synthetic(out, name="slice4", preset="tiny", seed=0, conf=None):
     """One synthetic slice as a user gets it: written as the Extended CMU Seasons release
     (``out/<name>/release/``: intrinsics.txt with an OPENCV camera, the database list with its
     poses, the query list, camera-poses/ for half of the queries; image names
-    ``img_<frame>_<camera>_<µs>us.jpg``, session k captured 30 k days after 2010-09-01), imported
+    ``img_<frame>_<camera>_<µs>us.jpg``, each session on its synthetic date), imported
     by kapture's ``kapture_import_Extended_CMU_Seasons.py`` into ``out/<name>/{mapping,query}``,
     then given its features under the configured type names (keypoints distorted by the lens)."""
     import pycolmap
@@ -286,7 +286,6 @@ def synthetic(out, name="slice4", preset="tiny", seed=0, conf=None):
     out = Path(out)
     number = int(name.removeprefix("slice"))
     cams = dict(cam0=conf.cameras[0], cam1=conf.cameras[1])
-    start = datetime.datetime(2010, 9, 1, 15, tzinfo=datetime.timezone.utc)
     with atomic_dir(out / name) as tmp:
         synth.main(preset, seed, tmp / "_synth")
         src = tmp / "_synth" / "slice0"
@@ -300,9 +299,9 @@ def synthetic(out, name="slice4", preset="tiny", seed=0, conf=None):
                                pycolmap.Camera(model="OPENCV", width=int(w), height=int(h),
                                                params=sensors[cams[sid]][2:]))  # fmt: skip
             for ts, sid, image in kapture.flatten(kd.records_camera):
-                session, frame = divmod(int(ts), 1_000_000)
-                us = int((start + datetime.timedelta(days=30 * session, seconds=0.1 * frame)).timestamp() * 1e6)
-                new = f"img_{frame:05d}_{cams[sid]}_{us}us.jpg"
+                # session_SS/camC/FFFFFF.png, dated in its season (µs since 1970, as CMU's names are)
+                session, frame = int(image.split("/")[0].removeprefix("session_")), int(Path(image).stem)
+                new = f"img_{frame:05d}_{cams[sid]}_{int(ts)}us.jpg"
                 frames.append((session, new, kd.trajectories[ts, sid]))
                 sources[new] = (root, kd, image, sid)
 

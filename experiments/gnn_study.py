@@ -27,6 +27,8 @@ PAPER_SETTINGS = {"gat-sum-paper": "gat-sum"}
 # another rule (select_points.RULES) than the paper's
 RULE_ROWS = {f"gat-sum+{rule}": ("gat-sum", rule) for rule in select_points.RULES if rule != "paper"}
 METHODS = tuple(train.METHODS) + tuple(PAPER_SETTINGS) + tuple(RULE_ROWS)
+# every row beyond the paper: not in its Table 1 (``all``), in ``--quick``
+BEYOND_PAPER = ("gat-sum-time", *RULE_ROWS)
 
 # What the study changes from the paper's TrainConfig, and why (docs/gnn.md):
 # - 128 images per step and 10 epochs: an epoch of one-image steps takes 35 s on a small world

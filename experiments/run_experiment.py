@@ -12,8 +12,9 @@ of every slice: train; camera 1 of slice 0: val; of the others: test), localizes
 and held-out queries on each full map, builds each slice's graph with them and the K-Cover
 labels, then runs the baselines (``baselines.py``: select → sparsify → evaluate over budgets and
 seeds) and the GNN methods (``gnn_study.py``: train per seed → score → select → sparsify →
-evaluate; any of gat-sum, gat-mean, graphconv, sage, gat-sum-bce-only, gat-sum-kc-only, and
-gat-sum-paper: gat-sum trained with the paper's own settings) and writes
+evaluate; any of gat-sum, gat-mean, graphconv, sage, gat-sum-bce-only, gat-sum-kc-only,
+gat-sum-paper: gat-sum trained with the paper's own settings, and beyond the paper gat-sum-time:
+the map images' dates as an input, gat-sum+cover and gat-sum+top: other selection rules) and writes
 ``results.json``, ``table1.md`` (``table1.py``), the paper's figures (``figures.py``),
 ``recall_vs_kpts.png`` and ``report.md``. Extended CMU Seasons slices are first checked (all
 missing inputs listed, with how to get them, before any work), split into map and query sessions,
@@ -52,7 +53,7 @@ ROOT = Path(__file__).resolve().parents[1]
 BASELINES = ("random", "ilp-map", "ilp-query")
 METHODS = BASELINES + gnn_study.METHODS
 DEFAULT_METHODS = BASELINES + ("gat-sum",)
-ALL = tuple(m for m in METHODS if m not in gnn_study.PAPER_SETTINGS and m not in gnn_study.RULE_ROWS)
+ALL = tuple(m for m in METHODS if m not in gnn_study.PAPER_SETTINGS and m not in gnn_study.BEYOND_PAPER)
 # Each preset's budgets reach down to the smallest Table 1 size (3 × 10⁴ of 2.8 × 10⁶ kpts) for every method;
 # dense's reach past the largest (2 × 10⁵: ≈ 64,600 kpts) too: 10,000 of gat-sum's points keep 63,600-65,000
 # kpts (world seed 0, slice1), Random's 69,000, too near it for every slice and seed
@@ -346,7 +347,7 @@ def main(argv=None):
         out = (args.out or ROOT / "runs" / "samples").absolute()
         with locked_run(out):
             return samples.main(out)
-    quick_methods = [*ALL, *gnn_study.RULE_ROWS]  # --quick: every row, the selection rules' too
+    quick_methods = [*ALL, *gnn_study.BEYOND_PAPER]  # --quick: every row, those beyond the paper too
     methods = list(ALL) if args.table1 else args.methods or (quick_methods if args.quick else list(DEFAULT_METHODS))
     seeds = args.seeds or ([0] if args.quick else [0, 1, 2])
     preset = "tiny" if args.quick else args.preset

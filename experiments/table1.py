@@ -37,8 +37,12 @@ ROWS = {  # results.json method name: the paper's row label
     "ilp-query": "ILP(query)",
     "gat-sum+cover": "GATConv + cover (beyond the paper)",
     "gat-sum+top": "GATConv + top (beyond the paper)",
+    "gat-sum-time": "GATConv + season input (beyond the paper)",
 }
-RULES = {"gat-sum+cover": "gat-sum", "gat-sum+top": "gat-sum"}  # selection-rule rows: the row of the paper's rule
+# Rows beyond the paper: the row each is measured against, per cell. The selection-rule rows select
+# from that row's trained models; gat-sum-time trains its own, with the map images' dates as well.
+BEYOND = {"gat-sum+cover": "gat-sum", "gat-sum+top": "gat-sum", "gat-sum-time": "gat-sum"}
+BEYOND_SECTION = "# Beyond the paper against GATConv (the paper's rule and inputs), per cell"
 # Rows measured against another row of the paper's table: gat-sum trained with the paper's own
 # settings is the paper's GATConv row as much as the study's gat-sum is.
 PAPER_ROW = {"gat-sum-paper": "gat-sum"}
@@ -145,10 +149,10 @@ def markdown(records, methods=None, paper=None, setting="synthetic", training=No
     lines += differences(got, paper, present) + [""]
     lines += ["", "# The paper's claims, measured", ""]
     lines += claims(got, paper, present) + [""]
-    rules = [m for m in present if m in RULES and RULES[m] in present]
-    if rules:
-        lines += ["", "# Selection rules against the paper's rule, per cell", ""]
-        lines += rule_ratios(got, rules, at) + [""]
+    beyond = [m for m in present if m in BEYOND and BEYOND[m] in present]
+    if beyond:
+        lines += ["", BEYOND_SECTION, ""]
+        lines += beyond_ratios(got, beyond, at) + [""]
     lines += ["", "# Orderings, measured against the paper", ""]
     lines += comparison(got, paper, present) + [""]
     lines += paragraphs(got, paper, present, at, setting, training)
@@ -176,19 +180,19 @@ def differences(got, paper, present):
     return lines
 
 
-def rule_ratios(got, rules, at):
-    """Each rule row's mean recall over the paper's rule's (same models and seeds), per cell."""
+def beyond_ratios(got, rows, at):
+    """Each row beyond the paper: its mean recall over its ``BEYOND`` row's (same seeds), per cell."""
     lines = [
-        "Recall of the rule over the paper's rule (random above 0.1) on the same trained models; > 1: the rule"
-        " keeps the better map.",
+        "Recall of the row over GATConv's (the paper's rule, random above 0.1, on descriptors alone; the same"
+        " training seeds, and for a selection rule the same trained models); > 1: the row keeps the better map.",
         "",
         *_header(at, lambda x: f"{int(x):,}"),
     ]
-    for m in rules:
+    for m in rows:
         cells = []
         for k in KEYS:
             for j in range(len(at)):
-                ours, base = got[k][m][0][j], got[k][RULES[m]][0][j]
+                ours, base = got[k][m][0][j], got[k][BEYOND[m]][0][j]
                 cells.append("–" if np.isnan(ours) or np.isnan(base) or base <= 0 else f"{ours / base:.2f}")
         lines.append(f"| {ROWS[m]} | " + " | ".join(cells) + " |")
     return lines

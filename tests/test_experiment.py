@@ -22,7 +22,7 @@ def run_cmd(out, *args):
 
 
 ALL_METHODS = ("random", "ilp-map", "ilp-query", "gat-sum", "gat-mean", "graphconv", "sage", "gat-sum-bce-only",
-               "gat-sum-kc-only", "gat-sum+cover", "gat-sum+top")  # fmt: skip
+               "gat-sum-kc-only", "gat-sum+cover", "gat-sum+top", "gat-sum-time")  # fmt: skip
 QUICK_BUDGETS = (5, 20, 100, 300)
 OUTPUTS = ("results.json", "report.md", "table1.md", "table1.json", "recall_vs_kpts.png", "fig5a_recall_vs_kpts.png",
            "fig5b_classification.png", "fig6_matches.png", "fig7_kept_points.png")  # fmt: skip
@@ -123,7 +123,14 @@ def test_quick_study_every_method_every_output_and_resume_after_a_kill(tmp_path)
         sel = json.loads((out / "selections" / "slice0" / f"gat-sum+{rule}-100-s0.json").read_text())
         assert sel["method"] == f"gat-sum+{rule}" and sel["info"]["rule"] == rule and len(sel["points"]) == 100
         assert sel["info"]["scores"].endswith("gat-sum-s0.npz") and not (out / "train" / f"gat-sum+{rule}-s0").exists()
-    assert "# Selection rules against the paper's rule, per cell" in (out / "table1.md").read_text()
+    assert (
+        "# Beyond the paper against GATConv (the paper's rule and inputs), per cell" in (out / "table1.md").read_text()
+    )
+    time_config = json.loads((out / "train" / "gat-sum-time-s0" / "config.json").read_text())["config"]
+    assert (
+        time_config["model"]["inputs"] == ["desc", "season"]
+        and (out / "scores" / "slice0" / "gat-sum-time-s0.npz").is_file()
+    )
 
     # the same records, Table 1 and report as an uninterrupted run
     fresh = run(tmp_path / "fresh")

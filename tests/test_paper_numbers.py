@@ -130,10 +130,10 @@ def test_selection_rule_rows_are_set_against_the_papers_rule_per_cell(paper_numb
     rows = paper_numbers["table1"]["rows"]
     top = {k: [v * 1.1 for v in rows["gat-sum"][k]] for k in KEYS}
     lines, _, _ = table1.markdown(records_from({**rows, "gat-sum+top": top}))
-    ratios = section(lines, "# Selection rules against the paper's rule, per cell")
+    ratios = section(lines, table1.BEYOND_SECTION)
     row = next(x for x in ratios if x.startswith(f"| {table1.ROWS['gat-sum+top']} |"))
     assert [c.strip() for c in row.split("|")[2:-1]] == ["1.10"] * 12
     assert not any(
         x.startswith(f"| {table1.ROWS['gat-sum+top']} |") for x in section(lines, "# Measured − the paper, per cell")
     )
-    assert "# Selection rules against the paper's rule, per cell" not in table1.markdown(records_from(rows))[0]
+    assert table1.BEYOND_SECTION not in table1.markdown(records_from(rows))[0]

@@ -67,6 +67,7 @@ from .presets import (
     Season,
     WorldConfig,
     check,
+    session_starts,
     world_config,
 )
 from .retrieval import global_descriptors
@@ -75,7 +76,7 @@ from .street import World, base_descriptors, detect, foliage_textures, make_worl
 
 __all__ = [
     "CAR", "CLASSES", "DIM", "FACADE", "FOLIAGE", "GLOBAL_TYPE", "GROUND", "POLE", "PRESETS", "WORLD_VERSION",
-    "Appearance", "Preset", "Retrieval", "Season", "WorldConfig", "check", "world_config", "global_descriptors",
+    "Appearance", "Preset", "Retrieval", "Season", "WorldConfig", "check", "session_starts", "world_config", "global_descriptors",
     "generate_slice", "World", "base_descriptors", "detect", "foliage_textures", "make_world", "observed_descriptors",
     "session_cameras", "check_same_world", "main", "add_arguments", "run",
 ]  # fmt: skip
@@ -111,7 +112,10 @@ def main(preset="tiny", seed=0, out="data/synthetic", triangulate=False, overrid
 
                 tri.main(slice_dir / "map", slice_dir / "map_colmap", pairs=slice_dir / "pairs_map.txt")
             logger.info("slice %d: %s", k, summary[f"slice{k}"])
-        info = dict(version=WORLD_VERSION, preset=preset, seed=seed, config=asdict(conf), slices=summary)
+        sessions = [dict(season=name, start=start.isoformat(), map=k < len(conf.map_seasons)) for k, (name, start)
+                    in enumerate(zip(tuple(conf.map_seasons) + tuple(conf.query_seasons), session_starts(conf)))]  # fmt: skip
+        info = dict(version=WORLD_VERSION, preset=preset, seed=seed, config=asdict(conf), sessions=sessions,
+                    slices=summary)  # fmt: skip
         (tmp / "world.json").write_text(to_json(info, indent=1) + "\n")
     for name, s in summary.items():
         print(

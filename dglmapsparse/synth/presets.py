@@ -5,8 +5,9 @@ which applies a JSON config and overrides and checks the result.
 May import: config, io_utils.
 """
 
+import datetime
 from dataclasses import dataclass, field, replace
-from typing import Dict, Tuple
+from typing import Dict, List, Tuple
 
 from ..config import override, read_json
 from ..io_utils import InputError
@@ -15,7 +16,10 @@ CLASSES = ("facade", "pole", "foliage", "ground", "car")
 FACADE, POLE, FOLIAGE, GROUND, CAR = range(len(CLASSES))
 DIM = 128
 GLOBAL_TYPE = "place_season"  # the global features' type name in kapture
-WORLD_VERSION = 2  # bumped whenever a preset's world changes
+# Session dates: the first session in 2010, each later one at least SESSION_GAP days after the one
+# before it and within SEASON_WINDOW days of its season's day of the year, at START_HOUR UTC
+FIRST_YEAR, SESSION_GAP, SEASON_WINDOW, START_HOUR = 2010, 14, 20, 10
+WORLD_VERSION = 3  # bumped whenever a preset's world changes (3: sessions dated in their seasons)
 
 
 @dataclass(frozen=True)
@@ -24,15 +28,16 @@ class Season:
     texture: int  # foliage appearance: seasons sharing it share leaf descriptors
     crown_opacity: float  # chance that a tree crown hides what lies behind it
     ground: float  # ground detectability (snow hides it in winter, and changes how the street looks)
+    day: int  # the middle of its window of days of the year (UTC): its sessions are dated within 20 days of it
 
 
 def _seasons():
     return {
-        "summer": Season(1.0, 0, 0.9, 1.0),
-        "late_summer": Season(1.0, 0, 0.85, 1.0),
-        "autumn": Season(0.9, 1, 0.7, 1.0),
-        "winter": Season(0.1, 2, 0.1, 0.3),
-        "spring": Season(0.6, 3, 0.5, 1.0),
+        "summer": Season(1.0, 0, 0.9, 1.0, day=190),  # 9 July
+        "late_summer": Season(1.0, 0, 0.85, 1.0, day=245),  # 2 September
+        "autumn": Season(0.9, 1, 0.7, 1.0, day=295),  # 22 October
+        "winter": Season(0.1, 2, 0.1, 0.3, day=30),  # 30 January
+        "spring": Season(0.6, 3, 0.5, 1.0, day=110),  # 20 April
     }
 
 
@@ -192,11 +197,28 @@ def world_config(preset="tiny", overrides=None, config=None) -> WorldConfig:
     return check(override(conf, overrides or {}, "overrides"), "overrides")
 
 
+def session_starts(conf: WorldConfig) -> List[datetime.datetime]:
+    """Each session's start (UTC), map sessions then queries, in chronological order: the sessions
+    are dated in their seasons (a winter session in January, not in July), so that the kapture's
+    timestamps (µs since 1970, as in Extended CMU Seasons) carry the seasonal cycle."""
+    starts, day = [], datetime.date(FIRST_YEAR, 1, 1) - datetime.timedelta(SESSION_GAP)
+    for name in tuple(conf.map_seasons) + tuple(conf.query_seasons):
+        centre, day = conf.seasons[name].day, day + datetime.timedelta(SESSION_GAP)
+        # the days of the year are counted on a 365-day circle: day 5 lies 25 days from day 345
+        while min(abs(day.timetuple().tm_yday - centre), 365 - abs(day.timetuple().tm_yday - centre)) > SEASON_WINDOW:
+            day += datetime.timedelta(1)
+        starts.append(datetime.datetime(day.year, day.month, day.day, START_HOUR, tzinfo=datetime.timezone.utc))
+    return starts
+
+
 def check(conf: WorldConfig, source) -> WorldConfig:
     """Values that have the right type but make no world."""
     for s in tuple(conf.map_seasons) + tuple(conf.query_seasons):
         if s not in conf.seasons:
             raise InputError(source, f"season {s!r} is not defined; seasons: {', '.join(conf.seasons)}")
+    for name, season in conf.seasons.items():
+        if not 1 <= season.day <= 365:
+            raise InputError(source, f"seasons.{name}.day: {season.day} is not a day of the year (1..365)")
     if conf.retrieval.pairs not in ("retrieval", "poses"):
         raise InputError(source, f"retrieval.pairs: {conf.retrieval.pairs!r}, expected 'retrieval' or 'poses'")
     look = conf.appearance

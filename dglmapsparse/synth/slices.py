@@ -9,9 +9,11 @@ from pathlib import Path
 import numpy as np
 
 from .. import pairs
-from .presets import CLASSES, DIM, GLOBAL_TYPE, WorldConfig
+from .presets import CLASSES, DIM, GLOBAL_TYPE, WorldConfig, session_starts
 from .retrieval import _global_config, _pairs, _write_global_features
 from .street import _unit, detect, foliage_textures, make_world, observed_descriptors, session_cameras
+
+FRAME_INTERVAL_US = 100_000  # 10 frames a second, as a car at 20 m/s records every 2 m
 
 # ---------------------------------------------------------------------------------------------
 # writing kapture
@@ -33,12 +35,13 @@ def _write_session_images(folder, world, tree, conf, sessions, seed, textures, r
         image_keypoints_to_file,
     )
 
-    meta = []
+    meta, starts = [], session_starts(conf)
     for s in sessions:
         cam_rng = np.random.default_rng([seed, 1, s])
+        start_us = int(starts[s].timestamp()) * 1_000_000
         for f, (centre, R, cam) in enumerate(session_cameras(conf, cam_rng)):
             name = f"session_{s:02d}/cam{cam}/{f // 2:06d}.png"
-            ts = s * 1_000_000 + f // 2
+            ts = start_us + (f // 2) * FRAME_INTERVAL_US  # the two cameras of a frame share its time
             rng = np.random.default_rng([seed, 2, s, f])
             ids, uv, depth = detect(world, tree, conf, centre, R, s, rng)
             desc = observed_descriptors(world, ids, s, textures, conf, rng)
