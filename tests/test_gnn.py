@@ -12,8 +12,8 @@ from dglmapsparse import kapture_io, localize, losses, model, sampler, score, se
 from dglmapsparse.io_utils import InputError
 
 # the map-side fields the graph may hold; anything query-derived would be a leak into the blocks
-MAP_FIELDS = {"desc", "xy", "image", "kp_index", "xyz", "n_obs", "sensor", "timestamp", "session", "split", "center",
-              "n_kpts_file"}  # fmt: skip
+MAP_FIELDS = {"desc", "season", "xy", "image", "kp_index", "xyz", "n_obs", "sensor", "timestamp", "session", "split",
+              "center", "n_kpts_file"}  # fmt: skip
 
 
 def quick_conf(**changes):
@@ -233,7 +233,7 @@ def test_no_query_derived_data_reaches_the_model(trainable, tiny_graph, synth_ti
                 assert set(block.srcnodes[nt].data) - {"_ID"} <= MAP_FIELDS
             for nt in block.dsttypes:
                 assert set(block.dstnodes[nt].data) - {"_ID"} <= MAP_FIELDS
-    assert model.INPUTS == (("keypoint", "desc"),)
+    assert model.INPUTS == (("keypoint", "desc"), ("keypoint", "season"))  # season: tests/test_time_input.py
 
     # the same map with its two query sets swapped: the graph's arrays and the scores are unchanged
     slice0 = synth_tiny / "slice0"
@@ -305,7 +305,7 @@ def test_train_score_select_sparsify_cli(trainable, val, synth_tiny, tmp_path):
                      "--out", tmp_path / "x.json")  # fmt: skip
     assert result.returncode == 2 and "short.npz" in result.stderr and not (tmp_path / "x.json").exists()
     net = model.build(64, seed=0)
-    with pytest.raises(InputError, match="64-D descriptors"):
+    with pytest.raises(InputError, match="64-D inputs"):
         score.score_inputs(net, G.load_scoring_inputs(trainable))
 
 

@@ -196,6 +196,34 @@ def test_selections_do_not_depend_on_the_truth_file(tiny, tmp_path):
     assert picks[:2] == picks[2:] and picks[0] != picks[1]
 
 
+@pytest.mark.parametrize("preset", ["tiny", "small"])
+def test_sessions_are_dated_in_their_seasons(preset, tiny):
+    """Every image's timestamp is a date (µs since 1970) within SEASON_WINDOW days of its session's
+    season's day of the year; sessions run in order, the map's before the queries'."""
+    import datetime
+
+    conf = synth.world_config(preset)
+    seasons = tuple(conf.map_seasons) + tuple(conf.query_seasons)
+    starts = synth.session_starts(conf)
+    assert starts == sorted(starts) and len(set(d.date() for d in starts)) == len(starts)
+    assert {d.year for d in starts[: len(conf.map_seasons)]} != {d.year for d in starts[len(conf.map_seasons) :]}
+    for name, start in zip(seasons, starts):
+        day, centre = start.timetuple().tm_yday, conf.seasons[name].day
+        assert min(abs(day - centre), 365 - abs(day - centre)) <= synth.presets.SEASON_WINDOW, (name, start)
+    assert [d.month for d, s in zip(starts, seasons) if s == "winter"] == [1, 1, 1]  # winter in January, not July
+    if preset != "tiny":
+        return
+    info = json.loads((tiny / "world.json").read_text())
+    assert [s["season"] for s in info["sessions"]] == list(seasons)
+    for part in ("map", "query"):
+        kd = kcsv.kapture_from_dir(str(tiny / "slice0" / part))
+        for ts, _, name in kapture.flatten(kd.records_camera):
+            session = int(name.split("/")[0].removeprefix("session_"))
+            taken = datetime.datetime.fromtimestamp(ts / 1e6, datetime.timezone.utc)
+            assert starts[session] <= taken < starts[session] + datetime.timedelta(hours=1), (part, name)
+            assert (part == "map") == (session < len(conf.map_seasons))
+
+
 def test_plot_world_command(tiny, tmp_path):
     result = run_cli("plot-world", "--slice", tiny / "slice0", "--out", tmp_path / "fig.png")
     assert result.returncode == 0, result.stderr
@@ -321,11 +349,13 @@ def test_same_config_same_seed_byte_identical_and_world_json_is_the_full_config(
 # The default worlds are frozen: the GNN is trained and compared on them. Changing a preset's
 # parameters needs a WORLD_VERSION bump (and the numbers in docs/ measured again).
 FROZEN = {
-    "version": 2,
-    "small": "ad8e998522558ee5e64dded27278b993130de5d60ceb67b3f5de5d6ec2d68949",
-    "tiny": "00ec81ab06eea5d908cb48e3b5ffb09b9b9bba0ec2983c75107a43972852b9cd",
-    "paper": "bb507537875b06cc647e31130a2b2023389faf54cde74c638eb2e8a4a51d9019",
-    "dense": "ba488a0490f6e282c327dd4a25a94f38d0b23a7afa5a2138039df9d35ab91256",  # fixed 2026-12-18, before any GNN
+    # 3 (2026-12-20): the sessions dated in their seasons (Season.day); every file but the records and
+    # trajectories is as version 2 wrote it (FROZEN_TINY_FILES kept its digests)
+    "version": 3,
+    "small": "eb2419558feb51da24f28e3f547b1c55b9569557029ce834c8a988fbd32c0cd4",
+    "tiny": "2245e075984b38993d83647ae9643251624c6afd1f840cb6d8f04f365ce39a24",
+    "paper": "99e7d7543850a925da322c66b8ec89df2798b97d7e35faa8527f348f860694c3",
+    "dense": "7e767df4af9f4c1c528c9fda272f4afb89520c25524a57608ec0e2f4525061d2",  # v2 fixed 2026-12-18, before any GNN
 }
 FROZEN_SLICES = {"small": 3, "tiny": 1, "paper": 1, "dense": 4}
 
@@ -400,6 +430,8 @@ def test_seed_sweep_world_row_reads_the_world(tiny):
 FROZEN_TINY_FILES = {
     "map/reconstruction/points3d.txt": "a705915d4f3ee54c811b5973915e798c41031e36b067f7b4c31036848bcd5597",
     "pairs_query_map.txt": "6460082b916fa3a9171f47d6d527f7e03df2bcba8a5291dab980fb2885a43c9d",
+    "map/sensors/records_camera.txt": "527412bdff8dd35232a043ec99ec9992399284c7ed03a01f1ac6a0d2ee8c145a",
+    "query/sensors/records_camera.txt": "7ee900c91eb47cdbbec396042c2b29d71a00e127a04fcaccc96c8f848b93983b",
     "map/reconstruction/descriptors/r2d2/session_00/cam1/000003.png.desc": (
         "377e614d0c95d2571396617111b2b47ee1acfafd9ce101a024bffdbb1070806f"
     ),

@@ -76,9 +76,9 @@ from .street import World, base_descriptors, detect, foliage_textures, make_worl
 
 __all__ = [
     "CAR", "CLASSES", "DIM", "FACADE", "FOLIAGE", "GLOBAL_TYPE", "GROUND", "POLE", "PRESETS", "WORLD_VERSION",
-    "Appearance", "Preset", "Retrieval", "Season", "WorldConfig", "check", "session_starts", "world_config", "global_descriptors",
-    "generate_slice", "World", "base_descriptors", "detect", "foliage_textures", "make_world", "observed_descriptors",
-    "session_cameras", "check_same_world", "main", "add_arguments", "run",
+    "Appearance", "Preset", "Retrieval", "Season", "WorldConfig", "check", "session_starts", "world_config",
+    "global_descriptors", "generate_slice", "World", "base_descriptors", "detect", "foliage_textures", "make_world",
+    "observed_descriptors", "session_cameras", "check_same_world", "main", "add_arguments", "run",
 ]  # fmt: skip
 
 logger = logging.getLogger(__name__)
@@ -112,8 +112,9 @@ def main(preset="tiny", seed=0, out="data/synthetic", triangulate=False, overrid
 
                 tri.main(slice_dir / "map", slice_dir / "map_colmap", pairs=slice_dir / "pairs_map.txt")
             logger.info("slice %d: %s", k, summary[f"slice{k}"])
-        sessions = [dict(season=name, start=start.isoformat(), map=k < len(conf.map_seasons)) for k, (name, start)
-                    in enumerate(zip(tuple(conf.map_seasons) + tuple(conf.query_seasons), session_starts(conf)))]  # fmt: skip
+        seasons = tuple(conf.map_seasons) + tuple(conf.query_seasons)
+        sessions = [dict(season=name, start=start.isoformat(), map=k < len(conf.map_seasons))
+                    for k, (name, start) in enumerate(zip(seasons, session_starts(conf)))]  # fmt: skip
         info = dict(version=WORLD_VERSION, preset=preset, seed=seed, config=asdict(conf), sessions=sessions,
                     slices=summary)  # fmt: skip
         (tmp / "world.json").write_text(to_json(info, indent=1) + "\n")
