@@ -10,7 +10,9 @@ random among those scoring above 0.1, topped up at random from the rest if they 
 (``--rule paper``). Rules beyond the paper's on the same scores: ``cover``, the K-Cover ILP on
 the map's visibility with each point weighted by its score instead of its observation count
 (``--solver``, ``--b`` as for ilp-map); ``top``, the highest-scoring points after a per-image
-floor: every map image keeps its ``--floor`` best points, or as many as fit n_desired. The
+floor: every map image keeps its ``--floor`` best points, or as many as fit n_desired; ``best``,
+the n_desired highest-scoring points and nothing else (``top`` with no floor: where the floor
+fits, on `small`, it spends the budget evenly on both cameras' images, docs/studies.md). The
 output is a selection file for ``sparsify``; its ``info`` holds the K-Cover objective of the
 selection on the map's visibility (every method, so they compare) and the ILP solver's status,
 bound and gap.
@@ -33,7 +35,7 @@ from .sparsify import Selection, write_selection
 logger = logging.getLogger(__name__)
 
 METHODS = ("random", "ilp-map", "ilp-query", "gnn")
-RULES = ("paper", "cover", "top")  # how ``gnn`` selects from the scores; the paper's is the default
+RULES = ("paper", "cover", "top", "best")  # how ``gnn`` selects from the scores; the paper's is the default
 GNN_THRESHOLD = 0.1  # the paper's
 TOP_FLOOR = 30  # ``top``: points each map image keeps before the rest go by score (K-Cover's b)
 
@@ -160,9 +162,10 @@ def select(method, graph_dir, n_desired, conf=None, seed=0, queries="test", scor
         if rule == "paper":
             sel = gnn_selection(values, n_desired, seed)
             points, info = sel.points, dict(scores=str(scores), **sel.info)
-        elif rule == "top":
-            points, used = top_points(values, visibility, n_desired, floor)
-            info = dict(scores=str(scores), floor=used, floor_asked=floor)
+        elif rule in ("top", "best"):
+            asked = floor if rule == "top" else 0
+            points, used = top_points(values, visibility, n_desired, asked)
+            info = dict(scores=str(scores), floor=used, floor_asked=asked)
         else:
             # scores in [0, 1] scaled to the counts' range, so λ and the MIP gap weigh as in ilp-map's problem
             counts = np.asarray(visibility.sum(axis=0)).ravel()

@@ -1,12 +1,14 @@
 """What the selections of a study run keep, and why they localize or not (analysis only).
 
-    python experiments/analysis.py --run runs/synthetic-small-0 [--slices slice1,slice2] [--budgets 125,250]
+    python experiments/analysis.py --run runs/synthetic-small-0 [--slices slice1,slice2] [--budgets 125,250] \
+        [--methods gat-sum,gat-sum+top]
 
 An analysis script: it reads each slice's ``truth/world.npz`` (the hidden class of every map
 point), which no method may read. Per test slice and selection it reports the class mix of the
-kept points, the share of them that the test camera's map images observe (``on cam1 side``),
-their mean track length and mean depth (distance from the map cameras that observe them), and
-from the evaluation the share of test queries localized and their median 2D-3D matches.
+kept points, their observations (``kpts``: the sparsified map's size), the share of them that
+the test camera's map images observe (``on cam1 side``), the share of those images left without
+any (``cam1 images empty``), their mean track length and mean depth (distance from the map
+cameras that observe them), and from the evaluation the share of test queries localized and their median 2D-3D matches.
 
 May import: dglmapsparse; the world's truth files, as an analysis (never a method's input).
 """
@@ -17,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dglmapsparse import graph, sparsify, synth
+from dglmapsparse import graph, select_points, sparsify, synth
 
 
 def map_classes(world, slice_name):
@@ -50,7 +52,8 @@ def class_mix(out, world, slice_name, budgets, methods, seed):
 
 
 def point_geometry(graph_dir, sensor="cam1"):
-    """Per map point: #observations, mean depth from its observing cameras, seen by ``sensor``."""
+    """Per map point: #observations, mean depth from its observing cameras, seen by ``sensor``;
+    and the (``sensor``'s map images × points) visibility matrix."""
     g, meta = graph.load_graph(graph_dir)
     kp, point = (x.numpy() for x in g.edges(etype=graph.VISIBILITY))
     image = g.nodes["keypoint"].data["image"].numpy()[kp]
@@ -62,15 +65,17 @@ def point_geometry(graph_dir, sensor="cam1"):
     on_side = np.zeros(n, bool)
     cam = meta["sensor_ids"].index(sensor)
     on_side[point[g.nodes["image"].data["sensor"].numpy()[image] == cam]] = True
-    return count, depth, on_side
+    visibility = select_points.map_visibility(g)[g.nodes["image"].data["sensor"].numpy() == cam]
+    return count, depth, on_side, visibility
 
 
 def profile(run, slice_name, budgets, methods=("random", "ilp-map", "ilp-query"), seed=0):
     """Markdown table of what each selection of one slice keeps and how it localizes."""
     run = Path(run)
     cls = map_classes(run / "world", slice_name)
-    count, depth, on_side = point_geometry(run / "graphs" / slice_name)
-    head = ["selection", "on cam1 side", "track length", "depth (m)", "stable", "localized", "median matches"]
+    count, depth, on_side, visibility = point_geometry(run / "graphs" / slice_name)
+    head = ["selection", "kpts", "on cam1 side", "cam1 images empty", "track length", "depth (m)", "stable",
+            "localized", "median matches"]  # fmt: skip
     head += ["recall (0.25 m, 2°)", "(5 m, 10°)"]
     lines = ["| " + " | ".join(head) + " |", "|---" * len(head) + "|"]
     for budget in budgets:
@@ -82,7 +87,9 @@ def profile(run, slice_name, budgets, methods=("random", "ilp-map", "ilp-query")
             ids = np.array(sparsify.read_selection(sel).points, dtype=np.int64)
             r = json.loads(res.read_text())
             stable = np.isin(cls[ids], (synth.FACADE, synth.POLE)).mean() if cls is not None else np.nan
-            row = [f"{method} {budget}", f"{on_side[ids].mean():.2f}", f"{count[ids].mean():.1f}"]
+            empty = (visibility[:, ids].getnnz(axis=1) == 0).mean()  # the test camera's map images left without points
+            row = [f"{method} {budget}", f"{count[ids].sum():,}", f"{on_side[ids].mean():.2f}", f"{empty:.2f}"]
+            row += [f"{count[ids].mean():.1f}"]
             row += [f"{depth[ids].mean():.1f}", f"{stable:.2f}", f"{r['n_localized'] / r['n_queries']:.2f}"]
             row += [f"{np.median([q['n_matches'] for q in r['queries']]):.0f}"]
             row += [f"{r['recall']['0.25m_2deg']:.3f}", f"{r['recall']['5m_10deg']:.3f}"]
@@ -95,9 +102,11 @@ if __name__ == "__main__":
     parser.add_argument("--run", required=True, type=Path, help="a run folder of experiments/run_experiment.py")
     parser.add_argument("--slices", help="comma-separated test slices (default: all evaluated)")
     parser.add_argument("--budgets", default="125,250", help="comma-separated point budgets")
+    parser.add_argument("--methods", default="random,ilp-map,ilp-query", help="comma-separated study rows")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
     slices = args.slices.split(",") if args.slices else sorted(p.name for p in (args.run / "evals").iterdir())
     for name in slices:
         print(f"\n## {args.run.name} {name}\n")
-        print("\n".join(profile(args.run, name, [int(b) for b in args.budgets.split(",")], seed=args.seed)))
+        budgets = [int(b) for b in args.budgets.split(",")]
+        print("\n".join(profile(args.run, name, budgets, args.methods.split(","), seed=args.seed)))

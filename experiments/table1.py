@@ -37,11 +37,12 @@ ROWS = {  # results.json method name: the paper's row label
     "ilp-query": "ILP(query)",
     "gat-sum+cover": "GATConv + cover (beyond the paper)",
     "gat-sum+top": "GATConv + top (beyond the paper)",
+    "gat-sum+best": "GATConv + best (beyond the paper)",
     "gat-sum-time": "GATConv + season input (beyond the paper)",
 }
 # Rows beyond the paper: the row each is measured against, per cell. The selection-rule rows select
 # from that row's trained models; gat-sum-time trains its own, with the map images' dates as well.
-BEYOND = {"gat-sum+cover": "gat-sum", "gat-sum+top": "gat-sum", "gat-sum-time": "gat-sum"}
+BEYOND = {"gat-sum+cover": "gat-sum", "gat-sum+top": "gat-sum", "gat-sum+best": "gat-sum", "gat-sum-time": "gat-sum"}
 BEYOND_SECTION = "# Beyond the paper against GATConv (the paper's rule and inputs), per cell"
 # Rows measured against another row of the paper's table: gat-sum trained with the paper's own
 # settings is the paper's GATConv row as much as the study's gat-sum is.

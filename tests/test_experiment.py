@@ -22,7 +22,7 @@ def run_cmd(out, *args):
 
 
 ALL_METHODS = ("random", "ilp-map", "ilp-query", "gat-sum", "gat-mean", "graphconv", "sage", "gat-sum-bce-only",
-               "gat-sum-kc-only", "gat-sum+cover", "gat-sum+top", "gat-sum-time")  # fmt: skip
+               "gat-sum-kc-only", "gat-sum+cover", "gat-sum+top", "gat-sum+best", "gat-sum-time")  # fmt: skip
 QUICK_BUDGETS = (5, 20, 100, 300)
 OUTPUTS = ("results.json", "report.md", "table1.md", "table1.json", "recall_vs_kpts.png", "fig5a_recall_vs_kpts.png",
            "fig5b_classification.png", "fig6_matches.png", "fig7_kept_points.png")  # fmt: skip
@@ -119,7 +119,7 @@ def test_quick_study_every_method_every_output_and_resume_after_a_kill(tmp_path)
     assert "## The GNN" in report and (out / "scores" / "slice0" / "gat-sum-kc-only-s0.png").is_file()
     sel = json.loads((out / "selections" / "slice0" / "gat-sum-100-s0.json").read_text())
     assert sel["method"] == "gat-sum" and sel["info"]["kcover_objective"] > 0 and sel["info"]["rule"] == "paper"
-    for rule in ("cover", "top"):  # the rule rows select from gat-sum's own scores: no training of their own
+    for rule in ("cover", "top", "best"):  # the rule rows select from gat-sum's own scores: no training of their own
         sel = json.loads((out / "selections" / "slice0" / f"gat-sum+{rule}-100-s0.json").read_text())
         assert sel["method"] == f"gat-sum+{rule}" and sel["info"]["rule"] == rule and len(sel["points"]) == 100
         assert sel["info"]["scores"].endswith("gat-sum-s0.npz") and not (out / "train" / f"gat-sum+{rule}-s0").exists()

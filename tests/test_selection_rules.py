@@ -1,4 +1,4 @@
-"""Selection rules beyond the paper's on a GNN's scores (``select --method gnn --rule cover|top``):
+"""Selection rules beyond the paper's on a GNN's scores (``select --method gnn --rule cover|top|best``):
 exactly n_desired points, every map image with points keeps its floor, deterministic for the same
 scores and seed, scores of another map refused, the rules' own definitions checked by hand."""
 
@@ -47,7 +47,7 @@ def test_cover_weighs_points_by_score_not_by_observations():
         kcover.solve(a, 1, conf, weights=[0.2, np.nan, 0.5, 0.5])
 
 
-@pytest.mark.parametrize("rule", ["cover", "top"])
+@pytest.mark.parametrize("rule", ["cover", "top", "best"])
 def test_rules_from_the_cli(scored, tmp_path, rule):
     graph, path, values, visibility = scored
     n = len(values) // 4
@@ -63,7 +63,9 @@ def test_rules_from_the_cli(scored, tmp_path, rule):
     assert list(sel.points) == list(outs[1].points)  # same scores and seed, same selection
     kept = np.asarray(visibility[:, sel.points].sum(axis=1)).ravel()
     has = np.diff(visibility.tocsr().indptr) > 0
-    if rule == "top":
+    if rule == "best":  # the n highest scores, whatever --floor says
+        assert sel.info["floor"] == 0 and values[sel.points].min() >= np.delete(values, sel.points).max()
+    elif rule == "top":
         f = sel.info["floor"]
         assert f >= 1
         # the floor's definition: each image's f best points, all of them kept
@@ -82,7 +84,7 @@ def test_rules_refuse_another_maps_scores_and_other_methods(scored, tmp_path):
     graph, path, values, _ = scored
     short = tmp_path / "short.npz"
     score.write_scores(short, values[:-1], {})
-    for rule in ("cover", "top"):
+    for rule in ("cover", "top", "best"):
         out = tmp_path / f"{rule}.json"
         result = run_cli("select", "--method", "gnn", "--rule", rule, "--scores", short, "--graph", graph,
                          "--n-desired", 10, "--out", out)  # fmt: skip
