@@ -197,6 +197,9 @@ def test_cmu_release_imported_by_kaptures_importer_runs_to_a_report(tmp_path, co
     assert snapshot(data) == before, "the input kaptures were modified"
     sessions = json.loads((out / "world" / "slice4" / "sessions.json").read_text())["sessions"]
     assert [s["role"] for s in sessions] == ["map"] * 6 + ["query"] * 6
+    # the synthetic sessions' dates come through the release's image names: the map's season input
+    assert [s["day"] for s in sessions][:3] == ["2010-06-19", "2010-07-03", "2010-08-13"]
+    assert json.loads((out / "graphs" / "slice4" / "meta.json").read_text())["season_problem"] is None
     assert (out / "world" / "slice4" / "map" / "reconstruction" / "points3d.txt").is_file()  # COLMAP's
     check_outputs(out, ["slice4"], methods=("random", "ilp-map", "gat-sum"))
     report = (out / "report.md").read_text()
