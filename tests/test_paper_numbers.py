@@ -9,6 +9,7 @@ import pytest
 from conftest import ROOT
 
 sys.path.insert(0, str(ROOT / "experiments"))
+import compare_worlds  # noqa: E402
 import table1  # noqa: E402
 
 KEYS = ("0.25m_2deg", "0.5m_5deg", "5m_10deg")
@@ -137,3 +138,33 @@ def test_selection_rule_rows_are_set_against_the_papers_rule_per_cell(paper_numb
         x.startswith(f"| {table1.ROWS['gat-sum+top']} |") for x in section(lines, "# Measured − the paper, per cell")
     )
     assert table1.BEYOND_SECTION not in table1.markdown(records_from(rows))[0]
+
+
+def _run_folder(path, recall):
+    path.mkdir(parents=True)
+    cells = {k: {m: dict(mean=v[k], spread=[0] * 4, seeds=3) for m, v in recall.items()} for k in KEYS}
+    doc = dict(sizes_kpts=[1, 2, 3, 4], recall=cells)
+    (path / "table1.json").write_text(json.dumps(doc))
+    return path
+
+
+def test_compare_worlds_sets_each_beyond_row_against_gatconv_per_world(tmp_path):
+    base = {k: [0.1, 0.2, 0.4, 0.8] for k in KEYS}
+    better_small = {k: [0.2, 0.3, 0.2, 0.4] for k in KEYS}  # 2.0, 1.5, 0.5, 0.5
+    worse = {k: [0.1, 0.1, 0.4, 0.8] for k in KEYS}  # ties and a loss at the smallest sizes
+    runs = [_run_folder(tmp_path / "w0", {"gat-sum": base, "gat-sum+best": worse}),
+            _run_folder(tmp_path / "w1", {"gat-sum": base, "gat-sum+best": better_small, "gat-sum-time": worse}),
+            _run_folder(tmp_path / "w2", {"gat-sum": base, "gat-sum+best": better_small, "gat-sum-time": base}),
+            ]  # fmt: skip
+    lines = compare_worlds.main(runs, out=tmp_path / "cmp.md")
+    assert (tmp_path / "cmp.md").read_text() == "\n".join(lines) + "\n"
+    row = next(x for x in lines if x.startswith("| w1 (held out) |"))
+    assert [c.strip() for c in row.split("|")[2:-1]] == ["2.00", "1.50", "0.50", "0.50"] * 3
+    assert any(x.startswith("| w0 |") for x in lines)  # world 0 shown, not counted as held out
+    best = next(x for x in lines if x.startswith(f"- {table1.ROWS['gat-sum+best']}:"))
+    assert "12 of 12 cells" in best and "the goal is met" in best
+    time = next(x for x in lines if x.startswith(f"- {table1.ROWS['gat-sum-time']}:"))
+    assert "0 of 12 cells" in time and "goal" not in time
+    assert not any(table1.ROWS["gat-sum+cover"] in x for x in lines)  # a row no run has is left out
+    with pytest.raises(compare_worlds.InputError, match="table1.json"):
+        compare_worlds.main([tmp_path / "nowhere"])
