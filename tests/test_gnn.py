@@ -244,11 +244,11 @@ def test_no_query_derived_data_reaches_the_model(trainable, tiny_graph, synth_ti
     for nt in g.ntypes:
         for key, value in g.nodes[nt].data.items():
             assert torch.equal(value, g2.nodes[nt].data[key]), (nt, key)
-    net = model.build(128, seed=0)
-    assert np.array_equal(model.score_map(net, g), model.score_map(net, g2))
+    for net in (model.build(128, seed=0), model.build(130, train.method_config("gat-sum-time").model, seed=0)):
+        assert np.array_equal(model.score_map(net, g), model.score_map(net, g2))
     # ... and so are the scoring inputs saved beside each graph (what `score` reads)
     saved, saved2 = G.load_scoring_inputs(trainable), G.load_scoring_inputs(tmp_path / "swapped")
-    assert all(torch.equal(saved[k], saved2[k]) for k in ("desc_sum", "knn"))
+    assert all(torch.equal(saved[k], saved2[k]) for k in ("desc_sum", "season_sum", "knn"))
 
 
 def test_a_graph_without_splits_is_refused_for_training(synth_tiny, tmp_path):
