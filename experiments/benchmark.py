@@ -120,13 +120,15 @@ def stage_score(d, scale, conf):
     t0 = time.perf_counter()
     inputs = graph.load_scoring_inputs(d / "graph")
     t1 = time.perf_counter()
-    net = model.build(inputs["desc_sum"].shape[1], gnn_study.study_config(conf.method).model, conf.seed)
+    model_conf = gnn_study.study_config(conf.method).model
+    x = model.point_inputs(inputs, model_conf.inputs, d / "graph")  # the descriptors' sums, and any season's
+    net = model.build(x.shape[1], model_conf, conf.seed)
     runs = []
     for _ in range(3):
         t = time.perf_counter()
-        scores = model.score_points(net, inputs["desc_sum"], inputs["knn"])
+        scores = model.score_points(net, x, inputs["knn"])
         runs.append(time.perf_counter() - t)
-    assert len(scores) == len(inputs["desc_sum"])
+    assert len(scores) == len(x)
     return dict(seconds=min(runs[1:]), cold_seconds=runs[0], read_seconds=t1 - t0, threads=torch.get_num_threads())
 
 
