@@ -18,7 +18,8 @@ def run(out, *args):
 
 def run_cmd(out, *args):
     cmd = [sys.executable, str(ROOT / "experiments" / "run_experiment.py"), "--out", str(out), *map(str, args)]
-    return subprocess.run(cmd, capture_output=True, text=True, timeout=900)
+    # a hang guard, not a time budget: --quick runs 13 rows, over 15 min when the machine is shared
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=2400)
 
 
 ALL_METHODS = ("random", "ilp-map", "ilp-query", "gat-sum", "gat-mean", "graphconv", "sage", "gat-sum-bce-only",
