@@ -271,7 +271,7 @@ def test_checkpoints_of_another_model_are_refused(uninterrupted, trainable, tmp_
     code = cli.main(["score", "--graph", str(trainable), "--checkpoint", str(tmp_path / "d64.pt"), "--out",
                      str(tmp_path / "s.npz")])  # fmt: skip
     err = capsys.readouterr().err.strip().splitlines()
-    assert code == 2 and len(err) == 1 and "d64.pt: a model of 64-D descriptors; this map's are 128-D" in err[0], err
+    assert code == 2 and len(err) == 1 and "d64.pt: a model of 64-D inputs (desc); this map's are 128-D" in err[0], err
     # not a checkpoint at all
     (tmp_path / "junk.pt").write_bytes(b"\x00" * 100)
     code = cli.main(["score", "--graph", str(trainable), "--checkpoint", str(tmp_path / "junk.pt"), "--out",

@@ -300,7 +300,7 @@ def test_config_overrides_fields_nested_ones_included(tmp_path):
     assert conf.seasons["winter"].leaves == 0.0 and conf.seasons["winter"].texture == default.seasons["winter"].texture
     assert conf.seasons["summer"] == default.seasons["summer"]
     # a new season must be given in full, then it can be used
-    snow = {"seasons": {"blizzard": {"leaves": 0.0, "texture": 2, "crown_opacity": 0.0, "ground": 0.1}}}
+    snow = {"seasons": {"blizzard": {"leaves": 0.0, "texture": 2, "crown_opacity": 0.0, "ground": 0.1, "day": 20}}}
     conf = synth.world_config("tiny", {**snow, "query_seasons": ["blizzard"] * 6})
     assert conf.seasons["blizzard"].ground == 0.1
 
@@ -318,7 +318,10 @@ def test_config_overrides_fields_nested_ones_included(tmp_path):
         ({"retrieval": {"pairs": "oracle"}}, "retrieval.pairs: 'oracle', expected 'retrieval' or 'poses'"),
         ({"query_seasons": ["monsoon"]}, "season 'monsoon' is not defined"),
         ({"seasons": {"monsoon": {"leaves": 1.0}}}, "seasons.monsoon: a new entry needs every field"),
-        ({"seasons": {"m": {"leaves": 1, "texture": 1, "crown_opacity": 0, "ground": 1, "wind": 2}}}, "seasons.m.wind"),
+        (
+            {"seasons": {"m": {"leaves": 1, "texture": 1, "crown_opacity": 0, "ground": 1, "day": 9, "wind": 2}}},
+            "seasons.m.wind",
+        ),
         ("not an object", "holds one JSON object"),
     ],
 )
