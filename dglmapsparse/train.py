@@ -16,16 +16,19 @@ metrics so far), ``best.pt``, ``metrics.json`` and ``training.png``. ``--resume`
 the last checkpoint to the same weights an uninterrupted run reaches: nothing random is drawn
 outside the per-epoch seeded image order and the initial weights.
 
-May import: checkpoint, config, evaluate, graph, io_utils, kapture_io, labels, localize, losses, model, sampler, score,
-select_points, sparsify.
+Under ``torchrun --nproc-per-node N`` (``distributed``) the N ranks share each step's images:
+``images_per_step`` stays the step's size, so N ranks reach the weights of one process to float
+tolerance; rank 0 alone validates and writes.
+
+May import: checkpoint, config, distributed, evaluate, graph, io_utils, labels, localize, losses, model, sampler,
+select_points,
+validation.
 """
 
 import argparse
 import contextlib
-import io
 import json
 import logging
-import tempfile
 import time
 from dataclasses import asdict, dataclass, field
 from functools import cached_property
@@ -37,11 +40,13 @@ import torch
 
 from . import config as config_mod
 from .checkpoint import checkpoint_doc, load_checkpoint, model_from_checkpoint, save_checkpoint
+from .distributed import all_reduce_sum, barrier, data_parallel, process_group, world
 from .graph import load_graph, load_meta, load_scoring_inputs, require_inputs
 from .io_utils import InputError, atomic_file, run_lock, to_json
 from .labels import load_labels
 from .losses import LossConfig, to_torch_sparse, total_loss, training_area
 from .model import (
+    MapSparsifier,
     ModelConfig,
     blocks_input,
     build,
@@ -51,6 +56,7 @@ from .model import (
     point_inputs,
     scored_points,
 )
+from .validation import Validation, check_validation_map, validate
 
 logger = logging.getLogger(__name__)
 
@@ -161,31 +167,63 @@ class SliceData:
         return cls.from_graph(str(graph_dir), g, torch.from_numpy(load_labels(graph_dir).astype(np.float32)))
 
 
-def step_loss(model, data: SliceData, images, conf: TrainConfig, sample_seed=0):
-    """(L, L_BCE, L_KC) of the subgraphs of ``images`` (map image ids of ``data``)."""
+def step_loss(model, data: SliceData, images, conf: TrainConfig, sample_seed=0, part=None):
+    """(L, L_BCE, L_KC) of the subgraphs of ``images`` (map image ids of ``data``). ``part``:
+    (rank, ranks) of a distributed step, whose loss is then this rank's part of that step's loss
+    on its share of ``images`` (``model``: the ``distributed.data_parallel`` one)."""
     from .sampler import sample_blocks
 
+    weight = n_images = None
+    if part is not None:
+        images, weight, n_images = _rank_part(data, images, *part)
+        if len(images) == 0:
+            zero = model(None)
+            return zero, zero.detach(), zero.detach()
     seeds = {"image": torch.as_tensor(images, dtype=data.g.idtype)}
     if conf.point_sums and data.scoring["knn"] is not None:
         # the kNN block as rows of the graph's kNN table: no sampling, no DGL kernels (forward_table)
         points = np.unique(data.images_points[np.asarray(images)].indices)
         sources, nbr, dst = knn_rows(data.scoring["knn"], points)
-        s = model.forward_table(data.point_input(conf.model.inputs)[sources], nbr, dst)
+        s = _forward(model, "forward_table", data.point_input(conf.model.inputs)[sources], nbr, dst)
     elif conf.point_sums:
         import dgl
 
         knn_block = sample_blocks(data.point_sampler, data.g, seeds, sample_seed)[0]
-        s = model.forward_sums(
-            knn_block, data.point_input(conf.model.inputs)[knn_block.srcnodes["point"].data[dgl.NID]]
-        )
+        s = _forward(
+            model, "forward_sums", knn_block,
+            data.point_input(conf.model.inputs)[knn_block.srcnodes["point"].data[dgl.NID]],
+        )  # fmt: skip
         points = knn_block.dstnodes["point"].data[dgl.NID].numpy()
     else:
         blocks = sample_blocks(data.sampler, data.g, seeds, sample_seed)
         blocks = blocks[:2]  # g1 and g2; the last two hops only reach the seed images
-        s = model(blocks, blocks_input(data.g, blocks, conf.model.inputs))
+        s = _forward(model, "forward", blocks, blocks_input(data.g, blocks, conf.model.inputs))
         points = scored_points(blocks).numpy()
     phi = to_torch_sparse(data.images_points[np.asarray(images)][:, points])
-    return total_loss(s, data.label[points], data.area[points], phi, conf.loss)
+    if weight is not None:
+        weight = torch.from_numpy(weight[points].astype(np.float32))
+    return total_loss(s, data.label[points], data.area[points], phi, conf.loss, weight, n_images)
+
+
+def _forward(model, method, *args):
+    """A plain model's ``method``, or the same through DistributedDataParallel's one ``forward``."""
+    return getattr(model, method)(*args) if isinstance(model, MapSparsifier) else model(method, *args)
+
+
+def _rank_part(data: SliceData, images, rank, ranks):
+    """This rank's share of a step's ``images``, each point's BCE weight (1 / (the ranks whose
+    share observes it × the step's training-area points)), and the step's image count: the ranks'
+    losses then sum to the one-process loss of the whole step, points shared by two ranks once."""
+    from .distributed import multiplicity, share
+
+    parts = [share(images, r, ranks) for r in range(ranks)]
+    points = [np.unique(data.images_points[p].indices) for p in parts]
+    count = multiplicity(points, data.images_points.shape[1])
+    in_area = int(data.area.numpy()[np.unique(np.concatenate(points))].sum())
+    weight = np.zeros(len(count))
+    seen = count > 0
+    weight[seen] = 1.0 / (count[seen] * max(in_area, 1))
+    return parts[rank], weight, len(images)
 
 
 STEP_IMAGES = ("random", "covisible")  # TrainConfig.step_images
@@ -221,42 +259,6 @@ def epoch_batches(slices: List[SliceData], epoch, seed, per_step, step_images="r
             batches += [(k, order[i : i + per_step]) for i in range(0, len(order), per_step)]
     sample_seeds = rng.integers(0, 2**31, len(batches))
     return [(*batches[i], int(s)) for i, s in zip(rng.permutation(len(batches)), sample_seeds)]
-
-
-@dataclass
-class Validation:
-    graph: str
-    map: str
-    query: str
-    pairs: str
-    sensors: Optional[List[str]] = None
-
-
-def validate(model, inputs, val: Validation, conf: TrainConfig, seed, n_obs=None):
-    """Recall of the validation queries on the validation map sparsified by the model's scores
-    (``n_obs``: observations per point, for ``val_kpts_fraction``)."""
-    from . import evaluate, sparsify
-    from .localize import LocalizeConfig
-    from .score import score_inputs
-    from .select_points import gnn_selection, points_for_kpts
-
-    scores = score_inputs(model, inputs)
-    n = min(conf.val_budget, len(scores))
-    if conf.val_kpts_fraction > 0:
-        n = points_for_kpts(scores, n_obs, conf.val_kpts_fraction * n_obs.sum(), seed)
-    sel = gnn_selection(scores, n, seed)
-    # the stages' own one-line reports would break the progress output
-    with tempfile.TemporaryDirectory(prefix="dglmapsparse-val-") as tmp, contextlib.redirect_stdout(io.StringIO()):
-        tmp = Path(tmp)
-        sparsify.write_selection(tmp / "selection.json", sel)
-        sparsify.main(val.map, tmp / "selection.json", tmp / "map")
-        rec = evaluate.main(
-            tmp / "map", val.query, val.pairs, tmp / "eval", conf=LocalizeConfig(ransac=conf.val_ransac),
-            sensors=val.sensors,
-        )  # fmt: skip
-    recall = dict(rec["recall"])
-    recall["mean"] = float(np.mean(list(recall.values())))
-    return dict(recall=recall, n_kpts=rec["n_kpts"], n_points=n, n_above=int((scores > 0.1).sum()))
 
 
 def _resumable(conf_dict):
@@ -300,7 +302,7 @@ def main(graphs, out, val: Validation, conf: Optional[TrainConfig] = None, seed=
             raise InputError(d.name, f"descriptors of another size than {slices[0].name}'s {in_width}")
     in_width = int(input_features(slices[0].g, slice(0, 1), names).shape[1])  # the descriptors + any season
     val_inputs = load_scoring_inputs(val.graph)
-    _check_validation_map(val)
+    check_validation_map(val)
     n_obs = None
     if conf.val_kpts_fraction > 0:
         from .select_points import map_visibility
@@ -308,7 +310,13 @@ def main(graphs, out, val: Validation, conf: Optional[TrainConfig] = None, seed=
         n_obs = np.asarray(map_visibility(load_graph(val.graph)[0]).sum(axis=0)).ravel()
     model = build(in_width, conf.model, seed)
     opt = torch.optim.AdamW(model.parameters(), lr=conf.lr, betas=tuple(conf.betas), weight_decay=conf.weight_decay)
-    with run_lock(out, "training folder"):  # two trainings into one folder would mix checkpoints
+    rank, ranks = world()
+    if ranks > 1 and conf.images_per_step < ranks:
+        raise InputError("--config", f"images_per_step {conf.images_per_step}: {ranks} ranks share each step's "
+                                     f"images, so give at least {ranks}")  # fmt: skip
+    lead = rank == 0  # rank 0 alone writes, validates and prints
+    # two trainings into one folder would mix checkpoints
+    with process_group(), run_lock(out, "training folder") if lead else contextlib.nullcontext():
         metrics, best, start = [], None, 0
         last = _last_checkpoint(out) if resume else None
         if last is not None:
@@ -318,25 +326,35 @@ def main(graphs, out, val: Validation, conf: Optional[TrainConfig] = None, seed=
             model.load_state_dict(doc["model"])
             opt.load_state_dict(doc["optimizer"])
             metrics, best, start = doc["metrics"], doc["best"], doc["epoch"] + 1
-            print(f"{out}: resuming after epoch {doc['epoch']}")
-        elif not resume and any(p.name != ".lock" for p in out.iterdir()):
+            if lead:
+                print(f"{out}: resuming after epoch {doc['epoch']}")
+        elif not resume and out.is_dir() and any(p.name != ".lock" for p in out.iterdir()):
             raise InputError(out, "holds an earlier run: pass --resume to continue it, or choose another --out")
-        (out / "config.json").write_text(json.dumps(dict(config=asdict(conf), seed=seed, graphs=list(map(str, graphs)),
-                                                         val=asdict(val)), indent=1) + "\n")  # fmt: skip
+        barrier()  # every rank has read the folder before rank 0 writes to it
+        if lead:
+            run = dict(config=asdict(conf), seed=seed, ranks=ranks, graphs=list(map(str, graphs)), val=asdict(val))
+            (out / "config.json").write_text(json.dumps(run, indent=1) + "\n")
+        step_model, part = (data_parallel(model), (rank, ranks)) if ranks > 1 else (model, None)
         for epoch in range(start, conf.epochs):
             t0 = time.perf_counter()
             model.train()
             batches = epoch_batches(slices, epoch, seed, conf.images_per_step, conf.step_images)
             sums = np.zeros(3)
-            bar = tqdm(batches, desc=f"epoch {epoch + 1}/{conf.epochs}", disable=not progress, leave=False)
+            bar = tqdm(batches, desc=f"epoch {epoch + 1}/{conf.epochs}", disable=not (progress and lead), leave=False)
             for k, images, sample_seed in bar:
-                loss, l_bce, l_kc = step_loss(model, slices[k], images, conf, sample_seed)
+                loss, l_bce, l_kc = step_loss(step_model, slices[k], images, conf, sample_seed, part)
                 opt.zero_grad()
-                loss.backward()
+                # DDP averages the ranks' gradients, and the step's gradient is their parts' sum
+                (loss if part is None else loss * ranks).backward()
                 opt.step()
                 sums += [float(loss), float(l_bce), float(l_kc)]
-                bar.set_postfix(L=f"{float(loss):.3f}", bce=f"{float(l_bce):.3f}", kc=f"{float(l_kc):.2f}")
+                if part is None:  # a rank's part of the loss would read as the step's
+                    bar.set_postfix(L=f"{float(loss):.3f}", bce=f"{float(l_bce):.3f}", kc=f"{float(l_kc):.2f}")
+            if part is not None:
+                sums = np.array(all_reduce_sum(list(sums)))
             train_s = time.perf_counter() - t0
+            if not lead:
+                continue
             v = validate(model, val_inputs, val, conf, seed, n_obs)
             mean = sums / len(batches)
             val_s = time.perf_counter() - t0 - train_s
@@ -356,18 +374,10 @@ def main(graphs, out, val: Validation, conf: Optional[TrainConfig] = None, seed=
                 f" ({v['n_points']} points), "
                 f"{v['n_above']} points > 0.1, {train_s:.1f} s + {val_s:.1f} s"
             )
-        return metrics, best
-
-
-def _check_validation_map(val: Validation):
-    """The validation map must be the one its graph was built from: the scores of one map's
-    points would select another map's points by id, and validate nothing."""
-    from .io_utils import map_fingerprint
-    from .kapture_io import read_map_kapture
-
-    expected = load_meta(val.graph).get("map_fingerprint")
-    if expected and map_fingerprint(read_map_kapture(val.map)[2]) != expected:
-        raise InputError(val.map, f"is not the map of the validation graph {val.graph} (its points differ)")
+        barrier()  # the other ranks wait for rank 0's last validation and checkpoint
+        # DDP's reducer holds the process group: freed here, before ``process_group`` tears it down
+        del step_model
+        return (metrics, best) if lead else (None, None)
 
 
 def write_metrics(out, metrics, best):

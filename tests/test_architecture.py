@@ -20,14 +20,14 @@ MAX_LINES = 450
 # one above: kapture I/O -> stages on kapture folders -> graph schema -> graph and model ->
 # sampling and checkpoints -> scoring -> selection and labels -> training -> command line.
 LAYERS = [
-    ["io_utils", "config", "devices"],
+    ["io_utils", "config", "devices", "distributed"],
     ["kapture_io"],
     ["pairs", "kcover", "triangulate", "localize_reference", "localize", "sparsify", "evaluate", "synth", "plot_world"],
     ["schema"],
     ["graph", "model", "losses"],
     ["sampler", "checkpoint"],
     ["score"],
-    ["select_points", "labels"],
+    ["select_points", "labels", "validation"],
     ["train"],
     ["cli", "__main__"],
 ]
