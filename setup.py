@@ -31,6 +31,7 @@ setup(
         "scikit-learn",  # probes and metrics (the user listed it)
         "tqdm",
         "pyyaml",
+        "dask[distributed]",  # run_experiment.py --jobs / --scheduler: the per-slice stages on a Dask cluster
     ],
     extras_require={"test": ["pytest", "hypothesis==6.151.9"]},  # tests/test_fuzz.py
     entry_points={"console_scripts": ["dglmapsparse=dglmapsparse.cli:main"]},

@@ -7,7 +7,7 @@ queries. Every stage writes its output atomically and is skipped when that outpu
 ``collect`` gathers the records into ``results.json``; ``report`` draws recall against #kpts and
 writes the markdown tables.
 
-May import: dglmapsparse.
+May import: dglmapsparse, jobs.
 """
 
 import json
@@ -222,15 +222,44 @@ def validation_slice(slices):
     return slices[0] if len(slices) > 1 else None
 
 
-def run(out, world, slices, methods, budgets, seeds, conf=None, timings=None, val_slice=None, cameras=CAMERAS):
-    """The baselines on ``world``'s slices (``val_slice`` validates, the others are tested); the
-    caller gathers ``collect(out)`` once every method has run."""
-    conf = conf or kcover.KCoverConfig()
-    timings = {} if timings is None else timings
+def prepare_task(out, slice_dir, name, held_out, cameras, label_ilp):
+    """``prepare_slice`` as a task (``jobs``): returns its stage times."""
+    timings = {}
+    prepare_slice(out, slice_dir, name, held_out, timings, cameras=cameras, label_ilp=label_ilp)
+    return timings
+
+
+def evaluate_task(out, slice_dir, name, methods, budgets, seeds, conf, camera, prepared=None):
+    """``evaluate_slice`` as a task, once ``prepared`` (the slice's ``prepare_task``) is done."""
+    timings = {}
+    evaluate_slice(out, slice_dir, name, out / "graphs" / name, methods, budgets, seeds, conf, timings, camera)
+    return timings
+
+
+def submit(jobs, out, world, slices, methods, budgets, seeds, conf, val_slice=None, cameras=CAMERAS):
+    """Each slice's preparation, then its baselines, as tasks of ``jobs`` (``jobs.py``); returns
+    ({slice: its preparation}, every task)."""
+    prepared, tasks = {}, []
     for name in slices:
         held_out = "val" if name == val_slice else "test"
-        gdir = prepare_slice(out, world / name, name, held_out, timings, cameras=cameras, label_ilp=conf)
+        args = (out, world / name, name, held_out, cameras, conf)
+        prepared[name] = jobs.submit(prepare_task, *args, key=f"prepare-{name}")
+        tasks.append(prepared[name])
         if held_out == "test":
-            evaluate_slice(out, world / name, name, gdir, methods, budgets, seeds, conf, timings, cameras[1])
+            args = (out, world / name, name, methods, budgets, seeds, conf, cameras[1], prepared[name])
+            tasks.append(jobs.submit(evaluate_task, *args, key=f"baselines-{name}"))
+    return prepared, tasks
+
+
+def run(out, world, slices, methods, budgets, seeds, conf=None, timings=None, val_slice=None, cameras=CAMERAS):
+    """The baselines on ``world``'s slices (``val_slice`` validates, the others are tested), one
+    after the other; the caller gathers ``collect(out)`` once every method has run."""
+    from jobs import Sequential, merge_timings
+
+    conf = conf or kcover.KCoverConfig()
+    timings = {} if timings is None else timings
+    jobs = Sequential()
+    merge_timings(timings, jobs.gather(submit(jobs, out, world, slices, methods, budgets, seeds, conf, val_slice,
+                                              cameras)[1]))  # fmt: skip
     shutil.rmtree(out / "tmp", ignore_errors=True)
     return timings

@@ -7,7 +7,7 @@ Selections follow the paper's rule on the best epoch's scores, with the selectio
 training seed, and go through the same sparsify → evaluate stages as the baselines. Finished
 trainings (``done.json``), scores and evaluations are reused; an interrupted training resumes.
 
-May import: dglmapsparse, baselines.
+May import: dglmapsparse, baselines, jobs.
 """
 
 import json
@@ -108,13 +108,20 @@ def train_method(out, world, slices, method, seed, overrides, timings, val_slice
     return folder / "best.pt"
 
 
+def score_slice(out, name, trained, seed, checkpoint, timings):
+    """The scores of ``name``'s points by ``trained``'s model of ``seed`` (``checkpoint``)."""
+    gdir = out / "graphs" / name
+    scores_path = out / "scores" / name / f"{trained}-s{seed}.npz"
+    stage(f"score {name} {trained} s{seed}", scores_path, lambda: score.main(gdir, checkpoint, scores_path), timings)
+    return scores_path
+
+
 def evaluate_method(out, slice_dir, name, method, seed, checkpoint, budgets, timings, camera=CAMERAS[1], ilp=None):
     """Score ``name`` with ``checkpoint``, select every budget by the row's rule (``ilp``: the
     K-Cover solver of ``cover``), sparsify and evaluate."""
     gdir = out / "graphs" / name
     trained, rule = trained_and_rule(method)
-    scores_path = out / "scores" / name / f"{trained}-s{seed}.npz"
-    stage(f"score {name} {trained} s{seed}", scores_path, lambda: score.main(gdir, checkpoint, scores_path), timings)
+    scores_path = score_slice(out, name, trained, seed, checkpoint, timings)
     for budget in budgets:
         tag = f"{method}-{budget}-s{seed}"
         if (out / "evals" / name / tag).exists():
@@ -126,18 +133,62 @@ def evaluate_method(out, slice_dir, name, method, seed, checkpoint, budgets, tim
         sparsify_evaluate(out, slice_dir, name, tag, sel_path, timings, camera)
 
 
-def run(out: Path, world: Path, slices, methods, budgets, seeds, overrides=None, timings=None, val_slice=None,
-        cameras=CAMERAS, preset=None, ilp=None):  # fmt: skip
-    """Every GNN method × seed: train once (with ``preset``'s study settings; a rule row reuses its
-    trained method's model and scores), then evaluate on each test slice."""
-    timings = {} if timings is None else timings
+def train_task(out, world, slices, method, seed, overrides, val_slice, cameras, preset, prepared=None):
+    """``train_method`` as a task (``jobs``), once every slice is ``prepared``: its stage times."""
+    timings = {}
+    train_method(out, world, slices, method, seed, overrides, timings, val_slice, cameras, preset)
+    return timings
+
+
+def score_task(out, name, trained, seed, trained_task=None):
+    timings = {}
+    score_slice(out, name, trained, seed, out / "train" / f"{trained}-s{seed}" / "best.pt", timings)
+    return timings
+
+
+def evaluate_task(out, slice_dir, name, method, seed, budgets, camera, ilp, scored=None):
+    timings = {}
+    checkpoint = out / "train" / f"{trained_and_rule(method)[0]}-s{seed}" / "best.pt"
+    evaluate_method(out, slice_dir, name, method, seed, checkpoint, budgets, timings, camera, ilp)
+    return timings
+
+
+def submit(jobs, out, world, slices, methods, budgets, seeds, overrides=None, val_slice=None, cameras=CAMERAS,
+           preset=None, ilp=None, prepared=None):  # fmt: skip
+    """Every GNN method × seed as tasks of ``jobs``: one training per trained model (after
+    ``prepared``, the slices' preparations), one scoring per model and test slice, then each row's
+    selections and evaluations; a rule row shares its trained method's training and scores."""
     test = [name for name in slices if name != val_slice]
+    trainings, scorings, tasks = {}, {}, []
     for method in methods:
         trained = trained_and_rule(method)[0]
         for seed in seeds:
-            checkpoint = train_method(out, world, slices, trained, seed, overrides, timings, val_slice, cameras, preset)
+            if (trained, seed) not in trainings:
+                args = (out, world, slices, trained, seed, overrides, val_slice, cameras, preset, prepared)
+                trainings[trained, seed] = jobs.submit(train_task, *args, key=f"train-{trained}-s{seed}")
+                tasks.append(trainings[trained, seed])
             for name in test:
-                evaluate_method(out, world / name, name, method, seed, checkpoint, budgets, timings, cameras[1], ilp)
+                if (trained, seed, name) not in scorings:
+                    args = (out, name, trained, seed, trainings[trained, seed])
+                    scorings[trained, seed, name] = jobs.submit(
+                        score_task, *args, key=f"score-{name}-{trained}-s{seed}"
+                    )
+                    tasks.append(scorings[trained, seed, name])
+                args = (out, world / name, name, method, seed, budgets, cameras[1], ilp, scorings[trained, seed, name])
+                tasks.append(jobs.submit(evaluate_task, *args, key=f"evaluate-{name}-{method}-s{seed}"))
+    return tasks
+
+
+def run(out: Path, world: Path, slices, methods, budgets, seeds, overrides=None, timings=None, val_slice=None,
+        cameras=CAMERAS, preset=None, ilp=None):  # fmt: skip
+    """Every GNN method × seed, one after the other: train once (with ``preset``'s study settings; a
+    rule row reuses its trained method's model and scores), then evaluate on each test slice."""
+    from jobs import Sequential, merge_timings
+
+    timings = {} if timings is None else timings
+    jobs = Sequential()
+    tasks = submit(jobs, out, world, slices, methods, budgets, seeds, overrides, val_slice, cameras, preset, ilp)
+    merge_timings(timings, jobs.gather(tasks))
     shutil.rmtree(out / "tmp", ignore_errors=True)
     return timings
 

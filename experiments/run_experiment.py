@@ -23,7 +23,7 @@ slice3 validating. Finished stages are reused on a rerun; ``--quick``: the tiny 
 every method, four budgets.
 
 May import: dglmapsparse and the study's scripts: analysis, baselines, cmu, figures, gnn_study, probe_world,
-samples, table1.
+samples, table1, jobs.
 """
 
 import argparse
@@ -41,6 +41,7 @@ import baselines
 import cmu
 import figures
 import gnn_study
+import jobs
 import probe_world
 import samples
 import table1
@@ -71,16 +72,19 @@ ILP_SOLVERS = {"paper": "lp-round"}
 
 
 def study(out, world, slices, methods, budgets, seeds, train_overrides, ilp, timings, val_slice,
-          cameras=baselines.CAMERAS, preset=None):  # fmt: skip
-    """Every method on the prepared slices (the GNN with ``preset``'s study settings), then
-    results.json, Table 1, the figures: the report's lines about the methods."""
+          cameras=baselines.CAMERAS, preset=None, parallel=None):  # fmt: skip
+    """Every method on the slices (the GNN with ``preset``'s study settings), then results.json,
+    Table 1, the figures: the report's lines about the methods. ``parallel``: where the stages run
+    (``jobs.executor``); none: here, one after the other."""
     base = [m for m in methods if m in BASELINES]
     gnn = [m for m in methods if m in gnn_study.METHODS]
-    baselines.run(out, world, slices, base, budgets, seeds, ilp, timings, val_slice, cameras)
+    ex = parallel or jobs.Sequential()
+    prepared, tasks = baselines.submit(ex, out, world, slices, base, budgets, seeds, ilp, val_slice, cameras)
     if gnn:
-        gnn_study.run(
-            out, world, slices, gnn, budgets, seeds, train_overrides, timings, val_slice, cameras, preset, ilp
-        )
+        tasks += gnn_study.submit(ex, out, world, slices, gnn, budgets, seeds, train_overrides, val_slice, cameras,
+                                  preset, ilp, list(prepared.values()))  # fmt: skip
+    jobs.merge_timings(timings, ex.gather(tasks))
+    shutil.rmtree(out / "tmp", ignore_errors=True)
     records = baselines.collect(out)
     baselines.plot(records, out / "recall_vs_kpts.png")
     test = sorted({r["slice"] for r in records})
@@ -128,7 +132,7 @@ def write_report(out, report):
 
 def synthetic_run(
     out: Path, preset: str, world_seed: int, methods, budgets, seeds, world_config=None, train_overrides=None,
-    ilp=None,
+    ilp=None, parallel=None,
 ):  # fmt: skip
     t_start = time.perf_counter()
     timings = {}
@@ -145,8 +149,9 @@ def synthetic_run(
     val_slice = baselines.validation_slice(slices)
     ilp = ilp or kcover.KCoverConfig(time_limit=60.0)
     records, methods_report = study(
-        out, world, slices, methods, budgets, seeds, train_overrides, ilp, timings, val_slice, preset=preset
-    )
+        out, world, slices, methods, budgets, seeds, train_overrides, ilp, timings, val_slice, preset=preset,
+        parallel=parallel,
+    )  # fmt: skip
     report = [f"# dglmapsparse: synthetic benchmark, preset {preset}, world seed {world_seed}", ""]
     report += [
         "| slice | map images | query images | map points | map kpts | split of camera 1 |",
@@ -195,7 +200,8 @@ def synthetic_run(
     write_report(out, report + stage_times(timings, t_start))
 
 
-def cmu_run(out: Path, data: Path, slices, methods, budgets, seeds, train_overrides=None, ilp=None, conf=None):
+def cmu_run(out: Path, data: Path, slices, methods, budgets, seeds, train_overrides=None, ilp=None, conf=None,
+            parallel=None):  # fmt: skip
     """Extended CMU Seasons slices under ``data`` (``cmu.py``): checked first, then each turned
     into the study's slice layout under ``out/world``, then the same study."""
     conf = conf or cmu.CMUConfig()
@@ -207,8 +213,9 @@ def cmu_run(out: Path, data: Path, slices, methods, budgets, seeds, train_overri
     val_slice = conf.validation_slice if conf.validation_slice in slices else None
     ilp = ilp or kcover.KCoverConfig(time_limit=60.0)
     records, methods_report = study(
-        out, world, slices, methods, budgets, seeds, train_overrides, ilp, timings, val_slice, conf.cameras
-    )
+        out, world, slices, methods, budgets, seeds, train_overrides, ilp, timings, val_slice, conf.cameras,
+        parallel=parallel,
+    )  # fmt: skip
     report = [f"# dglmapsparse: Extended CMU Seasons {', '.join(slices)} (data: {data})", ""]
     report += [
         "Sessions (UTC capture days; sessions 0-5 map, the rest queries), and each slice's split of"
@@ -338,7 +345,15 @@ def main(argv=None):
     )
     parser.add_argument("--global-features", default=cmu.CMUConfig.global_features, help="CMU: global features type")
     parser.add_argument("--out", type=Path, help="run folder (default: runs/<dataset>[-<preset>-<seed>])")
+    parser.add_argument(
+        "--jobs", type=int, help="run the per-slice stages and trainings as tasks on a local Dask cluster of N workers"
+    )
+    parser.add_argument("--scheduler", help="... on the Dask cluster of this scheduler (tcp://HOST:PORT) instead")
     args = parser.parse_args(argv)
+    if args.jobs is not None and args.jobs < 1:
+        parser.error(f"--jobs {args.jobs}: give 1 or more workers")
+    if args.jobs and args.scheduler:
+        parser.error("--jobs and --scheduler: give one (--jobs starts a local cluster, --scheduler uses a running one)")
     datasets = args.dataset
     is_cmu = all(re.fullmatch(r"slice\d+", d) for d in datasets)
     if not is_cmu and (len(datasets) != 1 or datasets[0] not in ("synthetic", "samples")):
@@ -356,15 +371,18 @@ def main(argv=None):
         for m in methods:
             if m in gnn_study.METHODS:
                 gnn_study.study_config(m, overrides, preset)
+        # every input is checked before any work (and before a cluster starts)
         if is_cmu:
             slices = sorted(set(datasets), key=lambda s: int(s[5:]))
             conf = cmu.CMUConfig(local_features=args.local_features, global_features=args.global_features)
             out = (args.out or ROOT / "runs" / f"cmu-{'-'.join(slices)}").absolute()
             budgets = args.budgets or BUDGETS["tiny" if args.quick else "cmu"]
-            cmu.check(args.data.absolute(), slices, conf)  # before any work, before the run folder exists
+            cmu.check(args.data.absolute(), slices, conf)  # before the run folder exists
             ilp = kcover.KCoverConfig(time_limit=args.ilp_time_limit, solver=args.ilp_solver or "cbc")
-            with locked_run(out):
-                return cmu_run(out, args.data.absolute(), slices, methods, budgets, seeds, overrides, ilp, conf)
+            with jobs.executor(args.jobs, args.scheduler) as parallel, locked_run(out):
+                return cmu_run(
+                    out, args.data.absolute(), slices, methods, budgets, seeds, overrides, ilp, conf, parallel
+                )  # fmt: skip
         synth.world_config(preset, config=args.world_config)  # a bad config fails before anything is written
         tag = f"-{args.world_config.stem}" if args.world_config else ""
         out = (args.out or ROOT / "runs" / f"synthetic-{preset}-{args.world_seed}{tag}").absolute()
@@ -372,9 +390,10 @@ def main(argv=None):
         ilp = kcover.KCoverConfig(
             time_limit=args.ilp_time_limit, solver=args.ilp_solver or ILP_SOLVERS.get(preset, "cbc")
         )
-        with locked_run(out):  # a second run on this folder is refused, not interleaved
+        # a scheduler that is not there fails before any work; a second run on this folder is refused
+        with jobs.executor(args.jobs, args.scheduler) as parallel, locked_run(out):
             synthetic_run(
-                out, preset, args.world_seed, methods, budgets, seeds, args.world_config, overrides, ilp
+                out, preset, args.world_seed, methods, budgets, seeds, args.world_config, overrides, ilp, parallel
             )  # fmt: skip
     except InputError as e:
         sys.exit(f"run_experiment: error: {e}")

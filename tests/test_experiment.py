@@ -84,7 +84,8 @@ def check_outputs(out, slices, methods=ALL_METHODS, budgets=QUICK_BUDGETS, seeds
 
 def test_quick_study_every_method_every_output_and_resume_after_a_kill(tmp_path):
     """--quick (tiny, seed 0, every method): killed while the second model trains, rerun: it
-    reuses what was finished, completes every output, and gives the records a fresh run gives."""
+    reuses what was finished, completes every output, and gives the records a fresh run gives
+    (that one on two Dask workers)."""
     import os
     import signal
 
@@ -133,9 +134,10 @@ def test_quick_study_every_method_every_output_and_resume_after_a_kill(tmp_path)
         and (out / "scores" / "slice0" / "gat-sum-time-s0.npz").is_file()
     )
 
-    # the same records, Table 1 and report as an uninterrupted run
-    fresh = run(tmp_path / "fresh")
-    assert fresh.returncode == 0, fresh.stderr[-3000:]
+    # the same records, Table 1 and report as an uninterrupted run, whose stages ran on a local Dask
+    # cluster of two workers (run_experiment.py --jobs 2: jobs.py)
+    fresh = run(tmp_path / "fresh", "--jobs", "2")
+    assert fresh.returncode == 0 and "[jobs] 2 Dask worker(s) at tcp://" in fresh.stderr, fresh.stderr[-3000:]
     assert comparable(json.loads((tmp_path / "fresh" / "results.json").read_text())) == comparable(records)
     for name in ("table1.json", "table1.md"):
         assert (tmp_path / "fresh" / name).read_text() == (out / name).read_text(), name

@@ -1,0 +1,145 @@
+"""Where the study's stages run: in this process one after the other (the default), or as tasks
+on Dask (``dask.distributed``): ``--jobs N`` starts a local cluster of N single-threaded worker
+processes, ``--scheduler ADDRESS`` uses a running one (``dask scheduler`` and ``dask worker``
+started by hand, on one machine or many).
+
+Files stay the interface between stages: a task reads its inputs from the run folder and writes
+its outputs there (atomically, as every stage does), and returns only its stage times. So every
+worker must see the run folder at the same path: a shared filesystem is the assumption. A worker
+must also import the study's scripts: start it with ``PYTHONPATH=experiments`` from the repo root,
+in the repo's ``.venv`` (the local cluster's workers start with this process's ``sys.path``). A task whose
+worker dies is rerun by Dask on another worker; it starts its stage over, since a stage's
+outputs appear only when complete, and a training resumes from its last checkpoint.
+
+``Sequential`` and ``DaskJobs`` take the same calls: ``submit(fn, *args)`` returns a future whose
+arguments may be other futures (a task starts when they are done), ``gather(futures)`` their
+results. The sequential one runs each task as it is submitted, so a run without ``--jobs`` runs
+its stages in the order it always did.
+
+May import: nothing of the study's scripts (the tasks' functions are passed in).
+"""
+
+import os
+import sys
+from contextlib import contextmanager
+
+from dglmapsparse.io_utils import InputError
+
+
+class Done:
+    """A finished task's result, as a future."""
+
+    def __init__(self, value):
+        self.value = value
+
+    def result(self):
+        return self.value
+
+
+def _resolve(x):
+    if isinstance(x, Done):
+        return x.value
+    if isinstance(x, (list, tuple)):
+        return type(x)(_resolve(v) for v in x)
+    return x
+
+
+class Sequential:
+    """Each task runs when submitted, in this process."""
+
+    workers = 1
+
+    def submit(self, fn, *args, key=None):
+        return Done(fn(*_resolve(args)))
+
+    def gather(self, futures):
+        return [f.result() for f in futures]
+
+
+class DaskJobs:
+    """Tasks on a Dask cluster (``client``: a ``distributed.Client``)."""
+
+    def __init__(self, client):
+        self.client = client
+        self.workers = len(client.scheduler_info(n_workers=-1)["workers"])
+
+    def submit(self, fn, *args, key=None):
+        # a key of our own: Dask would merge two tasks of equal arguments, and names show in its logs
+        return self.client.submit(fn, *args, key=key, pure=False)
+
+    def gather(self, futures):
+        return self.client.gather(list(futures))
+
+
+def _importable(names):
+    import importlib
+
+    for name in names:
+        importlib.import_module(name)
+    return True
+
+
+@contextmanager
+def executor(jobs=None, scheduler=None, modules=("baselines", "gnn_study")):
+    """Sequential without ``jobs`` or ``scheduler``; else a Dask client on a local cluster of ``jobs``
+    workers or on the scheduler at ``scheduler``, closed (and the local cluster stopped) at the end."""
+    if not jobs and not scheduler:
+        yield Sequential()
+        return
+    saved = dict(os.environ)
+    quiet = {**saved, "DASK_LOGGING__DISTRIBUTED": "warning"}  # Dask's INFO lines would drown the stages'
+    try:
+        _set_environ(quiet)  # before distributed reads its config; the local workers inherit it
+        client, cluster = _connect(jobs, scheduler)
+        # A nanny sets its workers' OMP_NUM_THREADS=1 (and more) in this process's environment as it
+        # spawns them; this process's own subprocesses (synth's kapture-localization retrieval) would
+        # then sum floats in another order than a run without --jobs does.
+        _set_environ(quiet)
+        try:
+            jobs_ = DaskJobs(client)
+            if not jobs_.workers:
+                raise InputError(f"--scheduler {scheduler}", "the scheduler has no workers: start some (dask worker)")
+            try:
+                client.run(_importable, list(modules))
+            except ImportError as e:
+                raise InputError(
+                    f"--scheduler {scheduler}", f"a worker cannot import the study ({e}): start the workers from"
+                    " the repo root with PYTHONPATH=experiments, in its .venv",
+                )  # fmt: skip
+            print(f"[jobs] {jobs_.workers} Dask worker(s) at {client.scheduler.address}", file=sys.stderr, flush=True)
+            yield jobs_
+        finally:
+            client.close()
+            if cluster is not None:
+                cluster.close()
+    finally:
+        _set_environ(saved)
+
+
+def _connect(jobs, scheduler):
+    """(client, local cluster or None): the scheduler at ``scheduler``, or a new local cluster of
+    ``jobs`` single-threaded worker processes (they import the study as this process does: a spawned
+    process starts with its parent's ``sys.path``)."""
+    from distributed import Client, LocalCluster
+
+    if scheduler:
+        try:
+            return Client(scheduler, timeout="20s"), None
+        except (OSError, TimeoutError) as e:
+            raise InputError(f"--scheduler {scheduler}", f"no Dask scheduler answers there ({type(e).__name__})")
+    cluster = LocalCluster(
+        n_workers=jobs, threads_per_worker=1, processes=True, dashboard_address=None, worker_dashboard_address=None
+    )
+    return Client(cluster), cluster
+
+
+def _set_environ(env):
+    os.environ.clear()
+    os.environ.update(env)
+
+
+def merge_timings(timings, results):
+    """Each task's stage times into ``timings``, in the order the tasks were submitted."""
+    for t in results:
+        timings.update(t or {})
+    return timings
