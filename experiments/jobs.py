@@ -22,8 +22,13 @@ May import: nothing of the study's scripts (the tasks' functions are passed in).
 import os
 import sys
 from contextlib import contextmanager
+from pathlib import Path
 
 from dglmapsparse.io_utils import InputError
+
+# Dask's settings for the study's workers (see the file: the nanny's memory trimming is unset)
+WORKER_CONFIG = Path(__file__).with_name("dask.yaml")
+TRIM = "MALLOC_TRIM_THRESHOLD_"
 
 
 class Done:
@@ -107,6 +112,13 @@ def executor(jobs=None, scheduler=None, modules=("baselines", "gnn_study")):
                     " the repo root with PYTHONPATH=experiments, in its .venv",
                 )  # fmt: skip
             print(f"[jobs] {jobs_.workers} Dask worker(s) at {client.scheduler.address}", file=sys.stderr, flush=True)
+            trimming = sorted(w for w, v in client.run(_environ, TRIM).items() if v is not None)
+            if trimming:
+                print(
+                    f"[jobs] warning: {len(trimming)} worker(s) run with {TRIM} set (Dask's default), which slows"
+                    f" training about 1.5x here: start them with DASK_CONFIG={WORKER_CONFIG}",
+                    file=sys.stderr, flush=True,
+                )  # fmt: skip
             yield jobs_
         finally:
             client.close()
@@ -127,10 +139,29 @@ def _connect(jobs, scheduler):
             return Client(scheduler, timeout="20s"), None
         except (OSError, TimeoutError) as e:
             raise InputError(f"--scheduler {scheduler}", f"no Dask scheduler answers there ({type(e).__name__})")
-    cluster = LocalCluster(
-        n_workers=jobs, threads_per_worker=1, processes=True, dashboard_address=None, worker_dashboard_address=None
-    )
+    import dask.config
+    import yaml
+
+    with dask.config.set(_dotted(yaml.safe_load(WORKER_CONFIG.read_text()))):  # read as the nannies start
+        cluster = LocalCluster(
+            n_workers=jobs, threads_per_worker=1, processes=True, dashboard_address=None, worker_dashboard_address=None
+        )
     return Client(cluster), cluster
+
+
+def _dotted(tree, prefix=""):
+    """{"a": {"b": 1}} as {"a.b": 1}: dask.config.set replaces a whole subtree given as a dict."""
+    flat = {}
+    for k, v in tree.items():
+        if isinstance(v, dict):
+            flat.update(_dotted(v, f"{prefix}{k}."))
+        else:
+            flat[f"{prefix}{k}"] = v
+    return flat
+
+
+def _environ(name):
+    return os.environ.get(name)
 
 
 def _set_environ(env):

@@ -54,6 +54,11 @@ def test_local_cluster_reruns_a_killed_workers_stage_from_scratch(tmp_path):
         # the nanny's OMP_NUM_THREADS=1 ... stay the workers': this process's subprocesses compute as without --jobs
         assert {k: v for k, v in os.environ.items() if k != "DASK_LOGGING__DISTRIBUTED"} == before
         assert ex.workers == 2
+        # the workers keep Dask's OMP_NUM_THREADS=1 but not its memory trimming (experiments/dask.yaml)
+        on_workers = ex.client.run(jobs._environ, "MALLOC_TRIM_THRESHOLD_"), ex.client.run(
+            jobs._environ, "OMP_NUM_THREADS"
+        )
+        assert set(on_workers[0].values()) == {None} and set(on_workers[1].values()) == {"1"}, on_workers
         # dependencies: a task starts with the results of those it is given
         squares = [ex.submit(square_after, x, key=f"square-{x}") for x in range(4)]
         assert ex.gather([ex.submit(square_after, 5, squares, key="after")] + squares) == [25, 0, 1, 4, 9]
@@ -87,13 +92,15 @@ def test_study_on_a_scheduler_started_by_hand_gives_the_sequential_results(tmp_p
                 break
             time.sleep(0.5)
         address = json.loads(scheduler_file.read_text())["address"]
+        worker_env = {**env, "DASK_CONFIG": str(ROOT / "experiments" / "dask.yaml")}
         procs.append(subprocess.Popen([bin_dir / "dask", "worker", address, "--nworkers", "2", "--nthreads", "1",
-                                       "--no-dashboard"], cwd=ROOT, env=env, stdout=subprocess.DEVNULL,
+                                       "--no-dashboard"], cwd=ROOT, env=worker_env, stdout=subprocess.DEVNULL,
                                       stderr=subprocess.DEVNULL, start_new_session=True))  # fmt: skip
         args = ("--quick", "--methods", "random,ilp-map,gat-sum", "--budgets", "5,100")
         on_cluster = run_cmd(tmp_path / "cluster", *args, "--scheduler", address)
         assert on_cluster.returncode == 0, on_cluster.stderr[-3000:]
         assert "[jobs] 2 Dask worker(s) at " + address in on_cluster.stderr
+        assert "warning" not in on_cluster.stderr  # DASK_CONFIG unset the nannies' memory trimming
     finally:
         for p in procs:
             os.killpg(p.pid, signal.SIGTERM)
@@ -103,6 +110,15 @@ def test_study_on_a_scheduler_started_by_hand_gives_the_sequential_results(tmp_p
     assert comparable(records[0]) == comparable(records[1]) and len(records[0]) == 7
     for name in ("table1.json", "table1.md"):
         assert (tmp_path / "cluster" / name).read_text() == (tmp_path / "alone" / name).read_text(), name
+
+
+def test_workers_that_trim_memory_are_named_with_the_config_that_stops_it(tmp_path, monkeypatch, capsys):
+    (tmp_path / "dask.yaml").write_text("{}\n")  # Dask's own defaults: the nanny sets MALLOC_TRIM_THRESHOLD_
+    monkeypatch.setattr(jobs, "WORKER_CONFIG", tmp_path / "dask.yaml")
+    with jobs.executor(jobs=1) as ex:
+        assert set(ex.client.run(jobs._environ, "MALLOC_TRIM_THRESHOLD_").values()) == {"65536"}
+    err = capsys.readouterr().err
+    assert "1 worker(s) run with MALLOC_TRIM_THRESHOLD_ set" in err and f"DASK_CONFIG={tmp_path / 'dask.yaml'}" in err
 
 
 @pytest.mark.parametrize("bad", ["0", "-1"])
