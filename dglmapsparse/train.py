@@ -372,7 +372,8 @@ def main(graphs, out, val: Validation, conf: Optional[TrainConfig] = None, seed=
                 f"epoch {epoch + 1}/{conf.epochs}: L {mean[0]:.4f} (bce {mean[1]:.4f}, kc {mean[2]:.3f}), "
                 f"val recall {' / '.join(f'{x:.3f}' for x in v['recall'].values())} at {v['n_kpts']} kpts"
                 f" ({v['n_points']} points), "
-                f"{v['n_above']} points > 0.1, {train_s:.1f} s + {val_s:.1f} s"
+                f"{v['n_above']} points > 0.1, {train_s:.1f} s + {val_s:.1f} s",
+                flush=True,  # a pipe (tee, a driver watching the run) sees each epoch as it ends
             )
         barrier()  # the other ranks wait for rank 0's last validation and checkpoint
         # DDP's reducer holds the process group: freed here, before ``process_group`` tears it down
