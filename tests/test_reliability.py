@@ -71,7 +71,10 @@ def test_training_killed_mid_epoch_resumes_to_the_same_weights(sig, trainable, s
                                                                tmp_path):  # fmt: skip
     out = tmp_path / "run"
     cmd = dglmapsparse(*train_args(trainable, synth_tiny, conf_file, out))
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV)
+    # SIGINT at its default in the child, so that Python raises KeyboardInterrupt on it: a suite started
+    # in the background by a shell without job control (``cmd &``) inherits SIGINT ignored
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))  # fmt: skip
     seen = []
     for line in proc.stdout:
         seen.append(line)
