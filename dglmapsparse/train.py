@@ -21,8 +21,7 @@ Under ``torchrun --nproc-per-node N`` (``distributed``) the N ranks share each s
 tolerance; rank 0 alone validates and writes.
 
 May import: checkpoint, config, distributed, evaluate, graph, io_utils, labels, localize, losses, model, sampler,
-select_points,
-validation.
+select_points, validation.
 """
 
 import argparse
