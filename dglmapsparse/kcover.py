@@ -11,8 +11,16 @@ a constant λ·b each): ``KCoverResult.info["n_images_without_points"]`` counts 
 
 Solvers: ``cbc`` (PuLP and its bundled CBC, the user's choice), ``highs`` (highspy fed the sparse
 matrix directly), and ``lp-round`` (HiGHS's LP relaxation, rounded by keeping the n_desired points
-of largest fractional value; its gap is certified against the LP bound). With a time limit, the
-MIP solvers keep their best incumbent and report their own bound and gap.
+of largest fractional value; its gap is certified against the LP bound).
+
+What decides a result never depends on the machine's speed: the MIP solvers stop at a
+branch-and-bound node limit (``max_nodes``), run on one thread, keep their best incumbent there
+and report their own bound and gap (status ``node limit``), so the same problem gives the same
+selection on a loaded machine, a slower CPU or under ``--jobs``. The wall-clock ``time_limit`` is
+only a safety stop: a solve still running then is killed and fails (``SolverTimeout``), it never
+hands back whatever incumbent it held. CBC runs as a child process of ours (PuLP writes the MPS
+file and reads the solution, in a temporary folder of ours), so an interrupt or SIGTERM kills it
+and removes its files.
 
 May import: io_utils.
 """
@@ -20,6 +28,7 @@ May import: io_utils.
 import logging
 import os
 import re
+import subprocess
 import sys
 import tempfile
 import time
@@ -34,16 +43,33 @@ from .io_utils import InputError
 logger = logging.getLogger(__name__)
 
 SOLVERS = ("cbc", "highs", "lp-round")
+MAX_NODES = 1000  # branch-and-bound nodes per MIP solve (measured: docs/selection.md)
+STATUSES = ("optimal", "node limit", "lp-rounded")
 
 
 class NoSolution(RuntimeError):
-    """The solver stopped (time limit) without any feasible selection: not bad input (the same
-    problem may solve with more time), so the CLI exits 1 ("failed"), not 2 ("error")."""
+    """The solver stopped (node limit) without any feasible selection: not bad input (the same
+    problem may solve with more nodes), so the CLI exits 1 ("failed"), not 2 ("error")."""
 
     def __init__(self, problem, build_seconds, solve_seconds):
-        super().__init__(problem + "; give it more --time-limit or try --solver lp-round")
+        super().__init__(problem + "; give it more --max-nodes or try --solver lp-round")
         self.problem = problem
         self.build_seconds, self.solve_seconds = build_seconds, solve_seconds
+
+
+class SolverTimeout(RuntimeError):
+    """The safety stop: a solve still running after ``time_limit`` seconds is killed and fails,
+    since keeping its incumbent would make the result depend on the machine's speed."""
+
+    def __init__(self, solver, seconds):
+        super().__init__(
+            f"{solver} was still solving after {seconds:g} s, the safety stop (--time-limit): no selection kept,"
+            " since one cut off by a clock would depend on the machine; give it more seconds or fewer --max-nodes"
+        )
+
+
+class SolverFailed(RuntimeError):
+    """The solver itself failed (CBC exited non-zero or wrote no solution): one line, naming its log."""
 
 
 @dataclass
@@ -53,9 +79,10 @@ class KCoverConfig:
     # ../shared/notes/synthetic-world-probe.md: λ = 10 ignored them, λ = 1000 worked)
     slack_weight: float = 1000.0
     solver: str = "cbc"  # PuLP + its bundled CBC, the user's choice; lp-round for paper-size maps
-    time_limit: float = 300.0  # s
+    # what decides a result: branch-and-bound nodes, the same count on any machine (docs/selection.md)
+    max_nodes: int = MAX_NODES
+    time_limit: float = 3600.0  # s: a safety stop only; a solve still running then fails (SolverTimeout)
     mip_rel_gap: float = 1e-4
-    threads: int = 0  # 0: the solver's default
 
 
 @dataclass
@@ -63,7 +90,7 @@ class KCoverResult:
     points: np.ndarray  # selected point ids, sorted
     objective: float  # qᵀx + λ·1ᵀζ of ``points`` (over the images that see some point)
     bound: float  # the solver's certified lower bound on the optimum
-    status: str  # "optimal", "time limit", "lp-rounded"
+    status: str  # one of STATUSES
     solver: str
     build_seconds: float
     solve_seconds: float
@@ -128,6 +155,8 @@ def _check(a, n_desired, conf):
         raise InputError("--solver", f"{conf.solver!r}: choose from {SOLVERS}")
     if conf.time_limit <= 0:
         raise InputError("--time-limit", f"must be positive (got {conf.time_limit})")
+    if conf.max_nodes < 0:
+        raise InputError("--max-nodes", f"must be 0 or more (got {conf.max_nodes})")
 
 
 def solve(a, n_desired, conf: KCoverConfig = None, weights=None) -> KCoverResult:
@@ -148,7 +177,7 @@ def solve(a, n_desired, conf: KCoverConfig = None, weights=None) -> KCoverResult
     res.objective = objective(a, res.points, conf, weights)  # recomputed: the same for every solver
     res.bound = min(res.bound, res.objective)
     res.info.update(n_images=int(a.shape[0]), n_points=int(a.shape[1]), n_images_without_points=dropped)
-    res.info.update(b=conf.b, slack_weight=conf.slack_weight, time_limit=conf.time_limit)
+    res.info.update(b=conf.b, slack_weight=conf.slack_weight, max_nodes=conf.max_nodes, mip_rel_gap=conf.mip_rel_gap)
     return res
 
 
@@ -196,20 +225,25 @@ def _highs_model(a, q, n_desired, conf, integer):
         lp.integrality_ = kinds
     h = _quiet_highs()
     h.setOptionValue("output_flag", False)
-    h.setOptionValue("time_limit", float(conf.time_limit))
+    h.setOptionValue("time_limit", float(conf.time_limit))  # the safety stop (SolverTimeout)
+    h.setOptionValue("mip_max_nodes", int(conf.max_nodes))
     h.setOptionValue("mip_rel_gap", float(conf.mip_rel_gap))
-    if conf.threads:
-        h.setOptionValue("threads", int(conf.threads))
+    h.setOptionValue("threads", 1)
+    h.setOptionValue("random_seed", 0)
     h.passModel(lp)
     return h
 
 
 def _run_highs(a, q, n_desired, conf, integer):
-    """(solved Highs, build seconds, solve seconds)."""
+    """(solved Highs, build seconds, solve seconds); a run stopped by the clock fails."""
+    import highspy
+
     t0 = time.perf_counter()
     h = _highs_model(a, q, n_desired, conf, integer)
     t1 = time.perf_counter()
     h.run()
+    if h.getModelStatus() == highspy.HighsModelStatus.kTimeLimit:
+        raise SolverTimeout("HiGHS", conf.time_limit)
     return h, t1 - t0, time.perf_counter() - t1
 
 
@@ -220,14 +254,15 @@ def _solve_highs(a, q, n_desired, conf):
     status = h.getModelStatus()
     info = h.getInfo()
     if info.primal_solution_status != highspy.SolutionStatus.kSolutionStatusFeasible.value:
-        raise NoSolution(f"HiGHS found no feasible selection in {conf.time_limit:g} s ({status})", build_s, solve_s)
+        raise NoSolution(f"HiGHS found no feasible selection in {conf.max_nodes} nodes ({status})", build_s, solve_s)
     x = np.asarray(h.getSolution().col_value)[: a.shape[1]]
     points = np.sort(np.argsort(-x, kind="stable")[:n_desired])
     optimal = status == highspy.HighsModelStatus.kOptimal
     return KCoverResult(
         points, float(info.objective_function_value), float(info.mip_dual_bound),
-        "optimal" if optimal else "time limit", "highs", build_s, solve_s,
-        {"solver_status": h.modelStatusToString(status), "solver_gap": float(info.mip_gap)},
+        "optimal" if optimal else "node limit", "highs", build_s, solve_s,
+        {"solver_status": h.modelStatusToString(status), "solver_gap": float(info.mip_gap),
+         "nodes": int(info.mip_node_count)},
     )  # fmt: skip
 
 
@@ -237,7 +272,7 @@ def _solve_lp_round(a, q, n_desired, conf):
     h, build_s, solve_s = _run_highs(a, q, n_desired, conf, integer=False)
     status = h.getModelStatus()
     if status != highspy.HighsModelStatus.kOptimal:
-        raise NoSolution(f"HiGHS did not solve the LP relaxation in {conf.time_limit:g} s ({status})", build_s, solve_s)
+        raise NoSolution(f"HiGHS did not solve the LP relaxation ({h.modelStatusToString(status)})", build_s, solve_s)
     x = np.asarray(h.getSolution().col_value)[: a.shape[1]]
     # the LP optimum is integral but for a few points (at most one per tight row): keep the
     # largest values, ties to the most observed point
@@ -248,10 +283,9 @@ def _solve_lp_round(a, q, n_desired, conf):
     return KCoverResult(points, np.nan, bound, "lp-rounded", "lp-round", build_s, solve_s, {"n_fractional": fractional})
 
 
-def _solve_cbc(a, q, n_desired, conf):
+def _cbc_problem(a, q, n_desired, conf):
     import pulp
 
-    t0 = time.perf_counter()
     n_m, n_p = a.shape
     prob = pulp.LpProblem("kcover", pulp.LpMinimize)
     x = prob.add_variable_matrix("x", range(n_p), cat=pulp.LpBinary)
@@ -264,27 +298,59 @@ def _solve_cbc(a, q, n_desired, conf):
         terms = [(x[i], 1) for i in indices[indptr[j] : indptr[j + 1]].tolist()]
         prob += pulp.LpConstraint(pulp.LpAffineExpression(terms + [(z[j], 1)]), pulp.LpConstraintGE, f"c{j}", conf.b)
     prob += pulp.LpConstraint(pulp.LpAffineExpression([(v, 1) for v in x]), pulp.LpConstraintEQ, "card", n_desired)
+    return prob, x
+
+
+def run_cbc(args, log, seconds):
+    """CBC as our child: killed (and waited for) if we are interrupted or the safety stop passes."""
+    with open(log, "w") as out:
+        proc = subprocess.Popen(args, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+        try:
+            proc.wait(timeout=seconds)
+        except subprocess.TimeoutExpired:
+            raise SolverTimeout("CBC", seconds)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    return proc.returncode
+
+
+def _solve_cbc(a, q, n_desired, conf):
+    import pulp
+
+    t0 = time.perf_counter()
+    prob, x = _cbc_problem(a, q, n_desired, conf)
     t1 = time.perf_counter()
+    # the CBC binary bundled with PuLP, on one thread (CBC's default; no -sec: its heuristics
+    # would then budget by the clock), stopped at max_nodes; PuLP writes the MPS file and reads
+    # the solution, but the process is ours (PuLP's own call leaves it running on SIGTERM)
+    cmd = pulp.COIN_CMD(path=pulp.PULP_CBC_CMD.pulp_cbc_path, msg=False)
     with tempfile.TemporaryDirectory(prefix="dglmapsparse-cbc-") as tmp:
-        log = Path(tmp) / "cbc.log"
-        # the CBC binary bundled with PuLP, driven through COIN_CMD (PULP_CBC_CMD, the same binary,
-        # warns that it will be removed in PuLP 4)
-        cmd = pulp.COIN_CMD(
-            path=pulp.PULP_CBC_CMD.pulp_cbc_path, msg=False, timeLimit=conf.time_limit, gapRel=conf.mip_rel_gap,
-            threads=conf.threads or None, logPath=str(log),
-        )  # fmt: skip
-        prob.solve(cmd)
-        text = log.read_text() if log.is_file() else ""
+        mps, sol, log = (str(Path(tmp) / f"kcover.{ext}") for ext in ("mps", "sol", "log"))
+        variables, variable_names, constraint_names, _ = prob.writeMPS(mps, rename=1)
+        args = [cmd.path, mps, "-ratio", repr(conf.mip_rel_gap), "-maxNodes", str(conf.max_nodes), "-solve",
+                "-printingOptions", "all", "-solution", sol]  # fmt: skip
+        code = run_cbc(args, log, conf.time_limit)
+        text = Path(log).read_text(errors="replace")
+        if code != 0 or not Path(sol).is_file():
+            last = next((line for line in reversed(text.splitlines()) if line.strip()), "no output")
+            raise SolverFailed(f"CBC exited {code} without a solution ({last.strip()})")
+        status, values, *_, sol_status = cmd.readsol_MPS(sol, prob, variables, variable_names, constraint_names)
     t2 = time.perf_counter()
-    values = np.array([v.varValue if v.varValue is not None else 0.0 for v in x])
+    prob.assignVarsVals(values)
+    prob.assignStatus(status, sol_status)
+    chosen = np.array([v.varValue if v.varValue is not None else 0.0 for v in x])
     # sol_status 1: proved optimal, 2: an integer solution, stopped before the proof
     if prob.sol_status not in (pulp.LpSolutionOptimal, pulp.LpSolutionIntegerFeasible):
-        raise NoSolution(f"CBC found no feasible selection in {conf.time_limit:g} s", t1 - t0, t2 - t1)
-    points = np.sort(np.argsort(-values, kind="stable")[:n_desired])
+        raise NoSolution(f"CBC found no feasible selection in {conf.max_nodes} nodes", t1 - t0, t2 - t1)
+    points = np.sort(np.argsort(-chosen, kind="stable")[:n_desired])
     optimal = prob.sol_status == pulp.LpSolutionOptimal
     found = re.search(r"Lower bound:\s+([-\d.eE+]+)", text)
     bound = float(found.group(1)) if found else (pulp.value(prob.objective) if optimal else -np.inf)
+    nodes = re.search(r"Enumerated nodes:\s+(\d+)", text)
+    info = {"solver_status": pulp.LpStatus[prob.status], "nodes": int(nodes.group(1)) if nodes else None}
     return KCoverResult(
-        points, float(pulp.value(prob.objective)), bound, "optimal" if optimal else "time limit", "cbc",
-        t1 - t0, t2 - t1, {"solver_status": pulp.LpStatus[prob.status]},
+        points, float(pulp.value(prob.objective)), bound, "optimal" if optimal else "node limit", "cbc",
+        t1 - t0, t2 - t1, info,
     )  # fmt: skip

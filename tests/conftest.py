@@ -104,6 +104,26 @@ def synth_street(tmp_path_factory):
 
 
 @pytest.fixture(scope="session")
+def synth_small(tmp_path_factory):
+    """The small preset at its own density (about 120 keypoints per image), a shorter street."""
+    from dglmapsparse import synth
+
+    out = tmp_path_factory.mktemp("synth") / "small"
+    synth.main("small", 0, out, overrides={"street_length": 40.0})
+    return out
+
+
+@pytest.fixture(scope="session")
+def small_graph(synth_small, tmp_path_factory):
+    """synth_small's slice0 as a graph (no query sets): ILP(map) at 400 points stops at a node limit."""
+    from dglmapsparse import graph
+
+    out = tmp_path_factory.mktemp("small_graph") / "graph"
+    graph.main(synth_small / "slice0" / "map", out)
+    return out
+
+
+@pytest.fixture(scope="session")
 def tiny_graph(synth_tiny, tmp_path_factory):
     """The tiny slice's graph with training (cam0) and test (cam1) queries localized on the full map."""
     from dglmapsparse import graph, localize

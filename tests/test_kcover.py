@@ -2,6 +2,12 @@
 
 import itertools
 import json
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import time
 
 import numpy as np
 import pytest
@@ -82,17 +88,83 @@ def test_bad_kcover_inputs(a, n, kw, problem):
         kcover.solve(sp.csr_matrix(a), n, kcover.KCoverConfig(**kw))
 
 
-def test_time_limit_keeps_the_incumbent_or_says_there_is_none():
+def big_instance():
     rng = np.random.default_rng(3)
-    a = sp.csr_matrix((rng.random((400, 20000)) < 0.01).astype(float))
-    conf = kcover.KCoverConfig(b=30, slack_weight=1000.0, solver="highs", time_limit=0.05)
-    try:
-        res = kcover.solve(a, 1000, conf)
-    except kcover.NoSolution as e:  # not an InputError: the CLI says "failed", exit 1
-        assert not isinstance(e, InputError)
-        assert "found no feasible selection in 0.05 s" in str(e) and "lp-round" in str(e)
-    else:
-        assert res.status == "time limit" and len(res.points) == 1000 and res.gap > 0
+    return sp.csr_matrix((rng.random((400, 20000)) < 0.01).astype(float))
+
+
+@pytest.mark.parametrize("solver", ["cbc", "highs"])
+def test_the_clock_is_only_a_safety_stop_that_fails(solver, tmp_path, monkeypatch):
+    """The wall clock never cuts a solve off to keep its incumbent: past it the solve fails loudly
+    (CBC killed, its files gone). The node limit decides (test below)."""
+    import psutil
+
+    a = big_instance()
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))  # where CBC's files would be left
+    with pytest.raises(kcover.SolverTimeout, match="still solving after 0.05 s, the safety stop") as e:
+        kcover.solve(a, 1000, kcover.KCoverConfig(solver=solver, max_nodes=10**6, time_limit=0.05))
+    assert not isinstance(e.value, InputError)  # the CLI says "failed", exit 1
+    assert list(tmp_path.iterdir()) == []
+    assert not [p for p in psutil.Process().children(recursive=True) if p.name() == "cbc"]
+    with pytest.raises(InputError, match="--max-nodes: must be 0 or more"):
+        kcover.solve(a, 10, kcover.KCoverConfig(solver=solver, max_nodes=-1))
+
+
+def select_line(graph_dir, out, *extra):
+    return [sys.executable, "-m", "dglmapsparse", "select", "--method", "ilp-map", "--graph", str(graph_dir),
+            "--n-desired", "400", "--out", str(out), *map(str, extra)]  # fmt: skip
+
+
+def test_a_limited_solve_gives_the_same_selection_on_a_loaded_single_core(small_graph, tmp_path):
+    """ILP(map) on a small slice stops at its node limit (CBC and HiGHS); rerun on one core with
+    one thread, beside a process that keeps that core busy, it keeps the same selection."""
+    env = {**os.environ, "DGLBACKEND": "pytorch"}
+    runs = {}
+    for solver, nodes in (("cbc", 20), ("highs", 2)):
+        for where in ("alone", "loaded"):
+            out = tmp_path / f"{solver}-{where}.json"
+            cmd, hog = select_line(small_graph, out, "--solver", solver, "--max-nodes", nodes), None
+            run_env = env
+            if where == "loaded":
+                cmd = ["taskset", "-c", "0", *cmd]
+                run_env = {**env, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
+                hog = subprocess.Popen(["taskset", "-c", "0", sys.executable, "-c", "while True: pass"])
+            try:
+                r = subprocess.run(cmd, capture_output=True, text=True, env=run_env, timeout=600)
+            finally:
+                if hog:
+                    hog.kill()
+                    hog.wait()
+            assert r.returncode == 0, r.stderr
+            assert f"{solver} stopped at its {nodes}-node limit" in r.stderr
+            doc = json.loads(out.read_text())
+            timed = ("seconds", "build_seconds", "solve_seconds")
+            runs[solver, where] = (doc["points"], {k: v for k, v in doc["info"].items() if k not in timed})
+        assert runs[solver, "alone"] == runs[solver, "loaded"], solver
+        assert runs[solver, "alone"][1]["status"] == "node limit" and runs[solver, "alone"][1]["gap"] > 0
+
+
+def test_sigterm_during_an_ilp_leaves_no_solver_and_no_files(small_graph, tmp_path):
+    import psutil
+
+    tmp = tmp_path / "tmp"
+    tmp.mkdir()
+    out = tmp_path / "sel.json"
+    cmd = select_line(small_graph, out, "--solver", "cbc", "--max-nodes", 10**7)
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "DGLBACKEND": "pytorch", "TMPDIR": str(tmp)})  # fmt: skip
+    deadline, cbc = time.time() + 300, []
+    while not cbc and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.2)
+        cbc = [p for p in psutil.Process(proc.pid).children(recursive=True) if p.name() == "cbc"]
+    assert cbc, "CBC never started"
+    time.sleep(1.0)  # inside the solve
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 143, err
+    assert err.strip().splitlines() == ["dglmapsparse select: interrupted by SIGTERM; no partial output was kept"]
+    assert not cbc[0].is_running() or cbc[0].status() == psutil.STATUS_ZOMBIE
+    assert list(tmp.iterdir()) == [] and not out.exists()
 
 
 def test_select_cli_feeds_sparsify(tiny_graph, synth_tiny, tmp_path):
@@ -172,11 +244,11 @@ def test_a_count_matrix_is_binarized():
 
 
 def test_select_without_incumbent_fails_with_exit_code_1(tiny_graph, tmp_path, monkeypatch):
-    """A time-out without a feasible selection is a failure (exit 1), not an input error (2)."""
+    """A node limit without a feasible selection is a failure (exit 1), not an input error (2)."""
     from dglmapsparse import cli
 
     def no_solution(a, q, n_desired, conf):
-        raise kcover.NoSolution(f"CBC found no feasible selection in {conf.time_limit:g} s", 0.0, 0.0)
+        raise kcover.NoSolution(f"CBC found no feasible selection in {conf.max_nodes} nodes", 0.0, 0.0)
 
     monkeypatch.setattr(kcover, "_solve_cbc", no_solution)
     out = tmp_path / "s.json"

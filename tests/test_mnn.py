@@ -8,17 +8,9 @@ import numpy as np
 import pytest
 import torch
 
-from dglmapsparse import localize, synth
+from dglmapsparse import localize
 from dglmapsparse.localize import LocalizeConfig, mnn, rounding
 from dglmapsparse.pairs import read_pairs
-
-
-@pytest.fixture(scope="module")
-def synth_small(tmp_path_factory):
-    """The small preset at its own density (about 120 keypoints per image), a shorter street."""
-    out = tmp_path_factory.mktemp("synth") / "small"
-    synth.main("small", 0, out, overrides={"street_length": 40.0})
-    return out
 
 
 def world_inputs(world):
@@ -213,6 +205,50 @@ def test_auto_precision_times_a_reduced_type_where_the_cpu_has_units(synth_tiny,
     got = localize.mutual_matches(*args(x), precision="auto", stats=stats)
     assert set(stats.calibration) == {"float32", "bfloat16"} and stats.precision in stats.calibration
     assert np.array_equal(got, reference(*args(x)))
+    # the tiny world is fewer batches than two calibrations' worth: every batch was a calibration
+    # batch, and the chosen precision's counts and times are the run's
+    assert stats.product_seconds > 0 and stats.pass_seconds > 0 and stats.rechecked.get("float64", 0) > 0
+    # products that leave their bound (here: bfloat16's columns reversed, as a faulty unit might) give
+    # other matches than float32 on the calibration batches: an error, never a silent drop
+    products = mnn._products
+
+    def faulty(d, q_lo, q_hi, m_lo, m_hi, precision, buf):
+        out = products(d, q_lo, q_hi, m_lo, m_hi, precision, buf)
+        return out.copy_(out.flip(-1)) if precision == "bfloat16" else out
+
+    monkeypatch.setattr(mnn, "_products", faulty)
+    with pytest.raises(mnn.CertificateFailed, match="bfloat16 products on cpu gave other matches than float32"):
+        localize.mutual_matches(*args(x), precision="auto")
+
+
+def test_products_of_subnormal_size_are_matched_exactly():
+    """float32 products below its normal range lose their relative precision: the bound's absolute
+    term sends such rows to float64 (here row 0's products round up to twice row 1's)."""
+    q = np.array([[2.0**-75, 2.0**-75]], np.float32)
+    m = np.array([[0.6 * 2.0**-74, 0.6 * 2.0**-74], [1.4 * 2.0**-74, 0]], np.float32)
+    assert (q @ m.T)[0, 0] > (q @ m.T)[0, 1]  # float32's own products disagree with the exact ones
+    for precision in ("float32", "bfloat16", "float16"):
+        got = localize.mutual_matches(q, np.array([0, 1]), m, np.array([0, 2]), [0], [0], precision=precision)
+        assert got.tolist() == [[0, 0, 1]], precision
+    assert rounding.error_bound("float32", 128)[1] > 0 and rounding.error_bound("float64", 128)[1] > 0
+
+
+def test_cuda_flags_are_off_while_matching_and_restored_after():
+    matmul = torch.backends.cuda.matmul
+    saved = {name: getattr(matmul, name) for name in mnn.CUDA_FLAGS}
+    try:
+        for name in mnn.CUDA_FLAGS:
+            setattr(matmul, name, True)
+        with pytest.raises(ZeroDivisionError):
+            with mnn.exact_cuda_products("cuda"):
+                assert not any(getattr(matmul, name) for name in mnn.CUDA_FLAGS)
+                1 / 0
+        assert all(getattr(matmul, name) for name in mnn.CUDA_FLAGS)  # restored, also after an error
+        with mnn.exact_cuda_products("cpu"):  # nothing to do off CUDA
+            assert all(getattr(matmul, name) for name in mnn.CUDA_FLAGS)
+    finally:
+        for name, value in saved.items():
+            setattr(matmul, name, value)
 
 
 @pytest.mark.parametrize("ransac", ["pycolmap", "poselib"])
@@ -254,9 +290,12 @@ def test_cuda_matches_and_scores_equal_the_cpus(synth_tiny):
     from dglmapsparse import graph, kapture_io, model, schema
 
     _, x = next(world_inputs(synth_tiny))
-    for precision in ("float32", "auto"):
+    matmul = torch.backends.cuda.matmul
+    before = {name: getattr(matmul, name) for name in mnn.CUDA_FLAGS}
+    for precision in ("float32", "auto", "bfloat16", "float16"):
         got = localize.mutual_matches(*args(x), precision=precision, device="cuda")
         assert np.array_equal(got, localize.mutual_matches(*args(x), precision="float32")), precision
+        assert {name: getattr(matmul, name) for name in mnn.CUDA_FLAGS} == before  # restored
     g, _, _ = graph.build_graph(kapture_io.load_map(synth_tiny / "slice0" / "map"))
     inputs = schema.scoring_inputs(g)
     net = model.build(inputs["desc_sum"].shape[1], model.ModelConfig(), 0)

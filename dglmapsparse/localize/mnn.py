@@ -21,13 +21,18 @@ BLAS kernel) can differ from it only where their own rounding decided a near tie
 The same certificate lets the products run in bfloat16 or float16 (inputs rounded, accumulated in
 float32, output rounded: a larger bound, more rows decided again): where a CPU has matrix or
 vector units for them (AMX, AVX-512 BF16/FP16) or on a GPU, ``precision="auto"`` times each
-against float32 on the first pairs, checks that they give float32's matches, and keeps the
-fastest; elsewhere it keeps float32.
+against float32 on a spread of batches (each warmed up first), checks that they give float32's
+matches, and keeps the fastest; elsewhere it keeps float32. A precision that gives other matches
+there means the certificate failed, and is an error (``CertificateFailed``), never a silent drop.
+On CUDA, TF32 and cuBLAS's reduced-precision reductions are off while matching (and restored
+after): both would break the bounds; tensor cores' float32 accumulation need not round to
+nearest, so the reduced types' bound takes four times its unit roundoff there.
 
 May import: localize.rounding.
 """
 
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -38,6 +43,17 @@ from .rounding import DTYPES, PRECISIONS, Descriptors, candidate_precisions, err
 CALIBRATION_BATCHES = 8
 BLOCK = 2**20  # similarities per batch of small pairs (4 MB in float32); a pair above a quarter is alone
 GROUP = 16  # rows per group in column maxima
+# the accumulator's unit roundoff as a multiple of round-to-nearest's, per device type: tensor
+# cores may truncate (rounding.error_bound)
+ACCUMULATION = {"cuda": 4.0}
+# torch's switches that would let a CUDA product leave the bounds (TF32 inputs, reduced-precision
+# reductions inside float16 / bfloat16 GEMMs)
+CUDA_FLAGS = ("allow_tf32", "allow_fp16_reduced_precision_reduction", "allow_bf16_reduced_precision_reduction")
+
+
+class CertificateFailed(RuntimeError):
+    """A reduced precision gave other matches than float32 on the calibration batches: the error
+    bound did not hold for this device's products."""
 
 
 @dataclass
@@ -51,6 +67,35 @@ class MatchStats:
     seconds: float = 0.0
     rechecked: dict = field(default_factory=dict)  # rows decided again: {"float64": n, "exact": n}
     calibration: dict = field(default_factory=dict)  # seconds per precision on the first pairs
+
+
+def merge_stats(stats, other):
+    """Add ``other``'s counts and times into ``stats`` (a calibration's, into the run's)."""
+    stats.pairs += other.pairs
+    stats.crowded += other.crowded
+    for name in ("product_seconds", "pass_seconds", "recheck_seconds"):
+        setattr(stats, name, getattr(stats, name) + getattr(other, name))
+    for k, v in other.rechecked.items():
+        stats.rechecked[k] = stats.rechecked.get(k, 0) + v
+    return stats
+
+
+@contextmanager
+def exact_cuda_products(device):
+    """On a CUDA device: TF32 and the reduced-precision reductions off while inside, restored after
+    (whatever they were, also on an error); elsewhere nothing to do."""
+    if torch.device(device).type != "cuda":
+        yield
+        return
+    matmul = torch.backends.cuda.matmul
+    saved = {name: getattr(matmul, name) for name in CUDA_FLAGS}
+    try:
+        for name in CUDA_FLAGS:
+            setattr(matmul, name, False)
+        yield
+    finally:
+        for name, value in saved.items():
+            setattr(matmul, name, value)
 
 
 def group_max(s):
@@ -159,9 +204,11 @@ def _match_by_index(d, blk, rv, groups, cm, q_lo, m_lo, e2, stats):
 
 def plan_batches(nq, nm, block, waste=0.25):
     """Pairs (indices into ``nq``, ``nm``) in batches for one padded product each: sorted by size,
-    a batch grows while its padded similarities fit ``block`` and pad at most ``waste`` of them;
-    a pair larger than a quarter of ``block`` is a batch of its own, unpadded (its product is
-    large enough to be efficient alone)."""
+    a batch takes the next pair while its real similarities so far are at most a quarter of
+    ``block`` and, with that pair, its padded similarities fit ``block`` and pad at most ``waste`` of
+    them (so a batch ends between a quarter and all of ``block``: large enough to be efficient, and
+    its buffer stays within ``block``); a pair larger than a quarter of ``block`` is a batch of its
+    own, unpadded (its product is large enough to be efficient alone)."""
     order = np.lexsort((nq, nm))
     batches, lo = [], 0
     while lo < len(order):
@@ -203,7 +250,7 @@ def _match_batch(d, q_lo, q_hi, m_lo, m_hi, norms, precision, buf, stats):
     """(pair in batch, query row, map row) arrays of the batch's exact mutual nearest neighbours
     (offsets in the images); ``norms``: (B, 2) the largest query and map descriptor norms of each pair."""
     q, _, (sq, sm) = d.get(precision)
-    rel, tiny = error_bound(precision, q.shape[1])
+    rel, tiny = error_bound(precision, q.shape[1], ACCUMULATION.get(d.device.type, 1.0))
     t = time.perf_counter()
     s = _products(d, q_lo, q_hi, m_lo, m_hi, precision, buf)
     if d.device.type == "cuda":
@@ -300,6 +347,11 @@ def product_floor(q_desc, q_start, m_desc, m_start, pair_q, pair_m, device="cpu"
     return time.perf_counter() - t
 
 
+def _same_rows(a, b):
+    """Whether two batches' matches are the same set (each precision finds them in its own order)."""
+    return np.array_equal(np.unique(a, axis=0), np.unique(b, axis=0))
+
+
 def _image_max(norm, start):
     """The largest descriptor norm of each image (0 for images without descriptors)."""
     norm = norm.cpu().numpy()
@@ -334,24 +386,31 @@ def mutual_matches(q_desc, q_start, m_desc, m_start, pair_q, pair_m, precision="
         pb, i, j = _match_batch(d, q_lo[k], q_hi[k], m_lo[k], m_hi[k], norms[k], precision, bufs[precision], st)
         return np.stack([k[pb], i, m_lo[k][pb] + j], axis=1)
 
-    out = []
-    if d.device.type == "cuda":  # TF32 products would break float32's error bound
-        torch.backends.cuda.matmul.allow_tf32 = False
-    candidates = candidate_precisions(precision, device)
-    chosen = candidates[0]
-    if len(candidates) > 1:  # each on a spread of batches: the quickest that gives float32's matches
-        sample = set(range(0, len(batches), max(1, len(batches) // CALIBRATION_BATCHES)))
-        results = {}
-        for p in candidates:
-            t = time.perf_counter()
-            results[p] = [run(batches[k], p, MatchStats()) for k in sorted(sample)]
-            stats.calibration[p] = time.perf_counter() - t
-        agree = [p for p in candidates if all(np.array_equal(a, b) for a, b in zip(results[p], results["float32"]))]
-        chosen = min(agree, key=stats.calibration.get)
-        out += results[chosen]
-        batches = [k for n, k in enumerate(batches) if n not in sample]
-    stats.precision = chosen
-    out += [run(k, chosen, stats) for k in batches]
+    with exact_cuda_products(d.device):
+        out = []
+        candidates = candidate_precisions(precision, device)
+        chosen = candidates[0]
+        if len(candidates) > 1 and batches:  # on a spread of batches: the quickest, once all give float32's matches
+            sample = sorted(set(range(0, len(batches), max(1, len(batches) // CALIBRATION_BATCHES))))
+            results, calibration = {}, {}
+            for p in candidates:
+                run(batches[sample[0]], p, MatchStats())  # warm-up (kernels, buffers): not timed
+                calibration[p] = MatchStats()
+                t = time.perf_counter()
+                results[p] = [run(batches[k], p, calibration[p]) for k in sample]
+                stats.calibration[p] = time.perf_counter() - t
+            wrong = [p for p in candidates if not all(map(_same_rows, results[p], results["float32"]))]
+            if wrong:
+                raise CertificateFailed(
+                    f"{', '.join(wrong)} products on {d.device} gave other matches than float32 on the calibration"
+                    " batches: their error bound does not hold on this device (use --matching-precision float32)"
+                )
+            chosen = min(candidates, key=stats.calibration.get)
+            out += results[chosen]
+            merge_stats(stats, calibration[chosen])
+            batches = [k for n, k in enumerate(batches) if n not in set(sample)]
+        stats.precision = chosen
+        out += [run(k, chosen, stats) for k in batches]
     stats.pairs += len(todo)
     if d.cache:
         stats.rechecked["exact"] = stats.rechecked.get("exact", 0) + len(d.cache)  # Fraction sums

@@ -21,29 +21,42 @@ DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch
 UNIT_ROUNDOFF = {"float32": 2.0**-24, "bfloat16": 2.0**-8, "float16": 2.0**-11, "float64": 2.0**-53}
 # CPU flags (/proc/cpuinfo) of units that make the reduced type's products quicker than float32's
 CPU_FLAGS = {"bfloat16": ("amx_bf16", "avx512_bf16"), "float16": ("amx_fp16", "avx512_fp16")}
-FP16_SUBNORMAL = 2.0**-25  # half the spacing of float16's subnormals: their absolute rounding error
+# Half the spacing of each type's subnormals: the absolute error of a value rounded into that range
+# (an underflowing product or input), which no relative bound covers
+# (bfloat16: float32's smallest normal, as AMX flushes bfloat16 subnormals to zero; float64: its
+# smallest subnormal, as half of it is not a float64)
+SUBNORMAL = {"float16": 2.0**-25, "bfloat16": 2.0**-126, "float32": 2.0**-150, "float64": 2.0**-1074}
 SLACK = 1 + 2.0**-20  # float64 margins: room for their own rounding
+# Norms below this are computed again in float64: their float32 squares may underflow
+TINY_NORM = 2.0**-50
 
 
 def gamma(n, u):
     return n * u / (1 - n * u)
 
 
-def error_bound(precision, dim):
-    """(rel, abs): |computed - exact| <= rel |q| |m| + abs for one similarity of ``dim``-D vectors of
-    norms |q|, |m| <= 1 (the reduced types see descriptors scaled so), products in ``precision``.
-    float32/float64: accumulation only. Reduced: both inputs rounded (u each), float32
-    accumulation, output rounded (u), float16's subnormals an absolute error each."""
+def error_bound(precision, dim, accumulation=1.0):
+    """(rel, abs): |computed - exact| <= rel |q| |m| + abs for one similarity of ``dim``-D vectors
+    (of norms |q|, |m| <= 1 for the reduced types, which see descriptors scaled so), products in
+    ``precision``, valid for every finite input. float32/float64: accumulation, and each of the
+    ``dim`` products' underflow (an absolute error of half the smallest subnormal spacing: without
+    it, products of subnormal size compare wrongly). Reduced: both inputs rounded (u each, and
+    their subnormals an absolute error each), float32 accumulation (with its underflow), output
+    rounded (u, and its subnormals). ``accumulation``: the accumulator's unit roundoff as a multiple
+    of round-to-nearest's (a GPU's tensor cores need not round to nearest: 4 there)."""
     if precision in ("float32", "float64"):
-        return gamma(dim, UNIT_ROUNDOFF[precision]), 0.0
-    u, g = UNIT_ROUNDOFF[precision], gamma(dim, UNIT_ROUNDOFF["float32"])
+        u = UNIT_ROUNDOFF[precision]
+        rel = gamma(dim, u)
+        return rel, dim * SUBNORMAL[precision] * (1 + rel) * (1 + u)
+    u, g = UNIT_ROUNDOFF[precision], gamma(dim, accumulation * UNIT_ROUNDOFF["float32"])
     inputs = 2 * u + u * u
     accumulated = g * (1 + u) ** 2
     rel = inputs + accumulated + u * (1 + inputs + accumulated)
-    tiny = FP16_SUBNORMAL if precision == "float16" else 0.0
+    tiny = SUBNORMAL[precision]
     # a subnormal input's error times the other vector's entries (sum of |entries| <= sqrt(dim)),
-    # and the output's own subnormal rounding
-    return rel, tiny * (1 + u) * 2 * dim**0.5 * (1 + g) + dim * tiny * tiny + tiny
+    # the accumulation's underflow, and the output's own subnormal rounding
+    underflow = dim * SUBNORMAL["float32"] * (1 + g)
+    return rel, tiny * (1 + u) * 2 * dim**0.5 * (1 + g) + dim * tiny * tiny + underflow * (1 + u) + tiny
 
 
 def cpu_flags(path="/proc/cpuinfo"):
@@ -69,11 +82,12 @@ def candidate_precisions(precision, device):
 def _norms(x):
     """Row norms as float64, each at least its exact value: float32 norms are within 128 x 2^-24
     of exact (relative), 2^-16 more covers them; rows whose float32 norm overflows (a damaged
-    descriptor of huge values) are computed again in float64."""
+    descriptor of huge values) or is so small that its squares may underflow (subnormal entries)
+    are computed again in float64, where neither happens to float32 values."""
     norms = torch.linalg.vector_norm(x, dim=1).double()
-    over = ~torch.isfinite(norms)
-    if bool(over.any()):
-        norms[over] = torch.linalg.vector_norm(x[over].double(), dim=1)
+    redo = ~torch.isfinite(norms) | (norms < TINY_NORM)
+    if bool(redo.any()):
+        norms[redo] = torch.linalg.vector_norm(x[redo].double(), dim=1)
     return norms * (1 + 2.0**-16)
 
 
