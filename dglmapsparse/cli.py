@@ -21,7 +21,7 @@ COMMANDS = {
     "sparsify": ("sparsify", "write a kapture map holding only the selected points and their keypoints"),
     "localize": ("localize", "localize queries on a kapture map (fast in-process, or kapture-localization)"),
     "evaluate": ("evaluate", "localize queries on a map and write recall vs map size (results.json)"),
-    "select": ("select_points", "choose the points to keep: random, ilp-map or ilp-query (K-Cover ILP)"),
+    "select": ("select_points", "choose the points to keep: random, ilp-map, ilp-query (K-Cover ILP) or gnn (scores)"),
     "label": ("labels", "ground-truth labels L_gt: K-Cover ILP on the training queries' visibility"),
     "graph": ("graph", "build the point/keypoint/image heterograph of a kapture map"),
     "sample": ("sampler", "print the four-hop subgraph of one map image"),

@@ -60,9 +60,9 @@ def solve_kcover(a, n_desired, conf, what, weights=None):
         build_seconds=round(res.build_seconds, 3), solve_seconds=round(res.solve_seconds, 3), visibility=what,
         **res.info,
     )  # fmt: skip
-    if res.status == "time limit":
+    if res.status == "node limit":
         print(
-            f"dglmapsparse: {conf.solver} hit the {conf.time_limit:g} s time limit: keeping its best selection, "
+            f"dglmapsparse: {conf.solver} stopped at its {conf.max_nodes}-node limit: keeping its best selection, "
             f"{res.gap:.2%} from the bound",
             file=sys.stderr,
         )
@@ -80,14 +80,23 @@ def gnn_points(scores, n_desired, seed, threshold=GNN_THRESHOLD):
 
 
 def points_for_kpts(scores, n_obs, kpts, seed, threshold=GNN_THRESHOLD):
-    """The most points the paper's rule can keep (``gnn_points`` with ``seed``) holding at most
-    ``kpts`` observations (``n_obs`` per point): a selection sized like Table 1's, by #kpts.
-    A bisection: the rule's selections of n points are not prefixes of one order."""
+    """A number of points n whose selection by the paper's rule (``gnn_points`` with ``seed``) holds
+    at most ``kpts`` observations (``n_obs`` per point) while n + 1's holds more, or every point if
+    they all fit: a selection sized like Table 1's, by #kpts. Found by bisection between 1 (checked:
+    raises ``InputError`` if not even one point fits) and all points; since the rule's selections of
+    successive sizes need not be nested, its #kpts need not grow with n, and the n found is such a
+    boundary, not necessarily the largest n that fits."""
     n_obs = np.asarray(n_obs)
-    lo, hi = 1, len(scores)
+
+    def fits(n):
+        return n_obs[gnn_points(scores, n, seed, threshold)].sum() <= kpts
+
+    if not len(scores) or not fits(1):
+        raise InputError("kpts", f"not even one point fits in {kpts:g} kpts")
+    lo, hi = 1, len(scores)  # fits(lo) holds throughout; hi: the largest n still possible
     while lo < hi:
         mid = (lo + hi + 1) // 2
-        if n_obs[gnn_points(scores, mid, seed, threshold)].sum() <= kpts:
+        if fits(mid):
             lo = mid
         else:
             hi = mid - 1
@@ -128,14 +137,18 @@ def gnn_selection(scores, n_desired, seed, threshold=GNN_THRESHOLD):
 
 
 def select(method, graph_dir, n_desired, conf=None, seed=0, queries="test", scores=None, rule="paper",
-           floor=TOP_FLOOR):  # fmt: skip
-    """A ``Selection`` of ``n_desired`` points of the graph's map by ``method`` (``gnn``: by ``rule``)."""
+           floor=None):  # fmt: skip
+    """A ``Selection`` of ``n_desired`` points of the graph's map by ``method`` (``gnn``: by ``rule``;
+    ``floor``: rule ``top``'s per-image floor, ``TOP_FLOOR`` when not given, refused for the others)."""
     if method not in METHODS:
         raise InputError("--method", f"{method!r}: choose from {METHODS}")
     if rule not in RULES:
         raise InputError("--rule", f"{rule!r}: choose from {RULES}")
     if rule != "paper" and method != "gnn":
         raise InputError("--rule", f"selects from a GNN's scores: use it with --method gnn, not {method}")
+    if floor is not None and (method, rule) != ("gnn", "top"):
+        raise InputError("--floor", f"only --method gnn --rule top keeps a per-image floor (not {method} {rule})")
+    floor = TOP_FLOOR if floor is None else floor
     if floor < 0:
         raise InputError("--floor", f"must be 0 or more (got {floor})")
     conf = conf or kcover.KCoverConfig()
@@ -185,7 +198,7 @@ def select(method, graph_dir, n_desired, conf=None, seed=0, queries="test", scor
 
 
 def main(method, graph_dir, n_desired, out, conf=None, seed=0, queries="test", scores=None, rule="paper",
-         floor=TOP_FLOOR):  # fmt: skip
+         floor=None):  # fmt: skip
     sel = select(method, graph_dir, n_desired, conf, seed, queries, scores, rule, floor)
     write_selection(out, sel)
     extra = ""
@@ -204,11 +217,21 @@ def add_kcover_arguments(parser: argparse.ArgumentParser, n_desired=None):
     parser.add_argument("--b", type=int, default=d.b, help="points each image should keep (K)")
     parser.add_argument("--slack-weight", type=float, default=d.slack_weight, help="λ, cost of a missing point")
     parser.add_argument("--solver", choices=kcover.SOLVERS, default=d.solver)
-    parser.add_argument("--time-limit", type=float, default=d.time_limit, help="seconds; the best incumbent is kept")
+    parser.add_argument(
+        "--max-nodes", type=int, default=d.max_nodes, help="branch-and-bound nodes per solve (cbc, highs): the solver"
+        " keeps its best selection there, the same on any machine"
+    )  # fmt: skip
+    parser.add_argument(
+        "--time-limit", type=float, default=d.time_limit, help="seconds: a safety stop; a solve still running then"
+        " fails (it never decides the selection)"
+    )  # fmt: skip
 
 
 def kcover_config(args):
-    return kcover.KCoverConfig(b=args.b, slack_weight=args.slack_weight, solver=args.solver, time_limit=args.time_limit)
+    return kcover.KCoverConfig(
+        b=args.b, slack_weight=args.slack_weight, solver=args.solver, max_nodes=args.max_nodes,
+        time_limit=args.time_limit,
+    )  # fmt: skip
 
 
 def add_arguments(parser: argparse.ArgumentParser):
@@ -219,7 +242,7 @@ def add_arguments(parser: argparse.ArgumentParser):
     parser.add_argument("--scores", help="gnn: scores file of `dglmapsparse score`")
     parser.add_argument("--rule", choices=RULES, default="paper", help="gnn: how the scores select (default: the"
                         " paper's: random above 0.1)")  # fmt: skip
-    parser.add_argument("--floor", type=int, default=TOP_FLOOR, help="gnn --rule top: points each map image keeps")
+    parser.add_argument("--floor", type=int, help=f"gnn --rule top only: points each map image keeps ({TOP_FLOOR})")
     parser.add_argument("--out", required=True, help="output selection file (JSON)")
 
 

@@ -110,14 +110,26 @@ def sparsify_evaluate(out, slice_dir, name, tag, selection, timings, camera=CAME
     timings[f"sparsify+evaluate {name} {tag}"] = round(time.perf_counter() - t, 1)
 
 
+def ilp_fields(selection):
+    """The K-Cover solve behind a selection file: its status ("optimal", "node limit",
+    "lp-rounded") and gap, None for a selection no ILP made (random, the paper's GNN rule)."""
+    info = json.loads(Path(selection).read_text())["info"] if Path(selection).is_file() else {}
+    if "status" not in info:
+        return dict(ilp_status=None, ilp_gap=None)
+    return dict(ilp_status=info["status"], ilp_gap=info["gap"])
+
+
 def collect(out):
-    """``results.json``: one record per method × slice × seed × budget (and the full maps)."""
+    """``results.json``: one record per method × slice × seed × budget (and the full maps), with
+    the ILP's status and gap where one made the selection."""
     records = []
     for path in sorted((out / "evals").glob("*/*/results.json")):
         rec = json.loads(path.read_text())
         row = {k: rec.get(k) for k in RECORD_KEYS}
         row["localizer"], row["seconds"], row["eval"] = rec["localizer"], rec["seconds"], str(path.parent)
         row["mean_matches"] = float(np.mean([q["n_matches"] for q in rec["queries"]]))
+        if row["method"] != "full":
+            row.update(ilp_fields(out / "selections" / path.parent.parent.name / f"{path.parent.name}.json"))
         records.append(row)
     (out / "results.json").write_text(to_json(records, indent=1) + "\n")
     return records

@@ -45,7 +45,8 @@ class BenchConfig:
     seed: int = 0
     budgets: Tuple[int, ...] = (10000, 20000)  # ILP(map) points at size 1, scaled with the map
     solvers: Tuple[str, ...] = ("cbc", "highs", "lp-round")
-    time_limit: float = 60.0  # s, each exact solver's own limit
+    time_limit: float = 60.0  # s, each exact solver's safety stop: a solve still running then is reported as such
+    max_nodes: int = 1000  # branch-and-bound nodes: the limit that decides a selection (kcover.MAX_NODES)
     # HiGHS does not check its clock everywhere in MIP presolve (ERGO-Code/HiGHS#1501): a stage past
     # this many times its limit is stopped and reported as such
     hard_limit_factor: float = 1.5
@@ -140,10 +141,15 @@ def stage_ilp(d, scale, conf, solver, k):
     from dglmapsparse import kcover, select_points, sparsify
 
     n = ilp_budget(conf, scale, k)
-    kconf = kcover.KCoverConfig(solver=solver, time_limit=conf.time_limit)
+    kconf = kcover.KCoverConfig(solver=solver, time_limit=conf.time_limit, max_nodes=conf.max_nodes)
     t = time.perf_counter()
     try:
         sel = select_points.select("ilp-map", d / "graph", n, kconf)
+    except kcover.SolverTimeout:
+        return dict(
+            seconds=time.perf_counter() - t, total_seconds=time.perf_counter() - t, n_desired=n,
+            status=f"still solving at the {conf.time_limit:g} s safety stop",
+        )  # fmt: skip
     except kcover.NoSolution as e:
         return dict(
             seconds=e.build_seconds + e.solve_seconds,
@@ -389,7 +395,9 @@ def parse_args(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", default="runs/benchmark")
     parser.add_argument("--scale", default="1", help="comma-separated sizes relative to the paper slice")
-    parser.add_argument("--time-limit", type=float, default=BenchConfig.time_limit, help="exact ILP solvers' limit")
+    parser.add_argument(
+        "--time-limit", type=float, default=BenchConfig.time_limit, help="exact ILP solvers' safety stop"
+    )
     parser.add_argument("--no-reference", action="store_true", help="skip kapture-localization's localizer")
     parser.add_argument(
         "--exact-at",

@@ -14,13 +14,17 @@ outputs appear only when complete, and a training resumes from its last checkpoi
 ``Sequential`` and ``DaskJobs`` take the same calls: ``submit(fn, *args)`` returns a future whose
 arguments may be other futures (a task starts when they are done), ``gather(futures)`` their
 results. The sequential one runs each task as it is submitted, so a run without ``--jobs`` runs
-its stages in the order it always did.
+its stages in the order it always did. A Dask task's key is its stage's name and a token of this
+run: two studies on one scheduler (another ``--out``, or the same one rerun) never share a task.
+When the run fails or is interrupted, its tasks are cancelled and the workers still running one
+are restarted (their nannies start fresh ones), so nothing keeps writing into its run folder.
 
 May import: nothing of the study's scripts (the tasks' functions are passed in).
 """
 
 import os
 import sys
+import uuid
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -62,18 +66,41 @@ class Sequential:
 
 
 class DaskJobs:
-    """Tasks on a Dask cluster (``client``: a ``distributed.Client``)."""
+    """Tasks on a Dask cluster (``client``: a ``distributed.Client``), keyed by this run's token."""
 
     def __init__(self, client):
         self.client = client
         self.workers = len(client.scheduler_info(n_workers=-1)["workers"])
+        self.token = uuid.uuid4().hex[:12]
+        self.futures = []
 
     def submit(self, fn, *args, key=None):
-        # a key of our own: Dask would merge two tasks of equal arguments, and names show in its logs
-        return self.client.submit(fn, *args, key=key, pure=False)
+        # a key of our own: Dask would merge two tasks of equal arguments, and names show in its
+        # logs; the run's token keeps another study's task of the same stage from being handed over
+        key = f"{key or fn.__name__}-{self.token}"
+        future = self.client.submit(fn, *args, key=key, pure=False)
+        self.futures.append(future)
+        return future
 
     def gather(self, futures):
         return self.client.gather(list(futures))
+
+    def stop(self):
+        """Cancel this run's unfinished tasks and restart the workers still running one: a task
+        cannot be stopped inside its worker, and would go on writing into the run folder."""
+        pending = [f for f in self.futures if not f.done()]
+        if not pending:
+            return []
+        keys = {f.key for f in pending}
+        busy = sorted(w for w, ks in self.client.processing().items() if keys & set(ks))
+        self.client.cancel(pending, force=True)
+        if busy:
+            try:
+                self.client.restart_workers(busy, timeout=60)
+            except Exception as e:  # workers without a nanny cannot be restarted
+                print(f"[jobs] warning: could not restart the worker(s) {', '.join(busy)} still running this run's"
+                      f" tasks ({type(e).__name__}: {e}); stop them by hand", file=sys.stderr, flush=True)  # fmt: skip
+        return busy
 
 
 def _importable(names):
@@ -97,8 +124,8 @@ def executor(jobs=None, scheduler=None, modules=("baselines", "gnn_study")):
         _set_environ(quiet)  # before distributed reads its config; the local workers inherit it
         client, cluster = _connect(jobs, scheduler)
         # A nanny sets its workers' OMP_NUM_THREADS=1 (and more) in this process's environment as it
-        # spawns them; this process's own subprocesses (synth's kapture-localization retrieval) would
-        # then sum floats in another order than a run without --jobs does.
+        # spawns them. Libraries already loaded here keep their threads, but the subprocesses this
+        # process starts later (COLMAP, kapture-localization's scripts) would run with one thread.
         _set_environ(quiet)
         try:
             jobs_ = DaskJobs(client)
@@ -119,7 +146,11 @@ def executor(jobs=None, scheduler=None, modules=("baselines", "gnn_study")):
                     f" training about 1.5x here: start them with DASK_CONFIG={WORKER_CONFIG}",
                     file=sys.stderr, flush=True,
                 )  # fmt: skip
-            yield jobs_
+            try:
+                yield jobs_
+            except BaseException:
+                jobs_.stop()
+                raise
         finally:
             client.close()
             if cluster is not None:

@@ -2,8 +2,8 @@
 
     run_experiment.sh [synthetic] [--preset small] [--world-seed 0] [--world-config FILE.json]
                       [--seeds 0,1,2] [--methods random,ilp-map,ilp-query,gat-sum | all[,gat-sum-paper]] [--table1]
-                      [--budgets N,N,...] [--train-config FILE.json] [--ilp-time-limit 60]
-                      [--ilp-solver cbc|highs|lp-round] [--out DIR] [--quick]
+                      [--budgets N,N,...] [--train-config FILE.json] [--ilp-max-nodes 1000]
+                      [--ilp-time-limit 3600] [--ilp-solver cbc|highs|lp-round] [--out DIR] [--quick]
     run_experiment.sh samples                  the bundled kapture samples through the real pipelines
     run_experiment.sh slice4 [slice3 ...] [--data data/cmu] [--quick]   Extended CMU Seasons (cmu.py)
 
@@ -67,7 +67,7 @@ BUDGETS = {
 }
 # CBC finds no incumbent within a minute on a paper-size slice, while the rounded LP relaxation
 # is optimal there (gap 0, docs/scale.md). On a dense slice (a third of its points) CBC ends
-# within the minute with gaps of at most 0.8 %, the rounding leaves up to 47 %: dense uses CBC.
+# with gaps of at most 0.8 %, the rounding leaves up to 47 %: dense uses CBC.
 ILP_SOLVERS = {"paper": "lp-round"}
 
 
@@ -86,8 +86,14 @@ def study(out, world, slices, methods, budgets, seeds, train_overrides, ilp, tim
     jobs.merge_timings(timings, ex.gather(tasks))
     shutil.rmtree(out / "tmp", ignore_errors=True)
     records = baselines.collect(out)
+    test = [name for name in slices if name != val_slice]
+    missing = missing_records(records, methods, budgets, seeds, test)
+    if missing:  # never a report (nor exit 0) without the records it is about
+        raise RuntimeError(
+            f"{out / 'results.json'}: {len(missing)} of the study's records are missing, e.g. {missing[0]}: a stage"
+            " did not write its evaluation (rerun to redo it)"
+        )
     baselines.plot(records, out / "recall_vs_kpts.png")
-    test = sorted({r["slice"] for r in records})
     report = [
         "",
         f"## Every method on the test slices ({', '.join(test)}; camera {cameras[1]} queries, fast localizer)",
@@ -110,11 +116,26 @@ def study(out, world, slices, methods, budgets, seeds, train_overrides, ilp, tim
     return records, report
 
 
+def missing_records(records, methods, budgets, seeds, test_slices):
+    """The (method, slice, seed, budget) the study must have recorded and has not (the full maps
+    too: one per test slice)."""
+    got = {(r["method"], r["slice"], r["seed"], r["budget"]) for r in records}
+    got |= {("full", r["slice"], None, None) for r in records if r["method"] == "full"}
+    want = [("full", name, None, None) for name in test_slices]
+    for m in methods:
+        for seed in seeds[:1] if m in baselines.DETERMINISTIC else seeds:
+            want += [(m, name, seed, b) for name in test_slices for b in budgets]
+    return [w for w in want if w not in got]
+
+
 def ilp_line(ilp):
     if ilp.solver == "lp-round":
         return "ILPs (labels, ILP(map), ILP(query)) are solved by lp-round: HiGHS's LP relaxation, rounded."
-    where = "(CBC keeps its best selection, with its gap, in `selections/`)"
-    return f"ILP solves are limited to {ilp.time_limit:g} s {where}."
+    return (
+        f"ILP solves ({ilp.solver}, one thread) stop at {ilp.max_nodes:,} branch-and-bound nodes, keeping their best"
+        " selection there (its status and gap in `selections/`, `results.json` and Table 1's marks); the same on any"
+        f" machine. A solve still running after {ilp.time_limit:g} s would fail the run (a safety stop)."
+    )
 
 
 def stage_times(timings, t_start):
@@ -147,7 +168,7 @@ def synthetic_run(
     synth.check_same_world(world, preset, world_seed, world_config)
     slices = sorted(info["slices"])
     val_slice = baselines.validation_slice(slices)
-    ilp = ilp or kcover.KCoverConfig(time_limit=60.0)
+    ilp = ilp or kcover.KCoverConfig()
     records, methods_report = study(
         out, world, slices, methods, budgets, seeds, train_overrides, ilp, timings, val_slice, preset=preset,
         parallel=parallel,
@@ -211,7 +232,7 @@ def cmu_run(out: Path, data: Path, slices, methods, budgets, seeds, train_overri
     for name in slices:
         cmu.prepare_slice(data, name, world / name, conf, stage, timings)
     val_slice = conf.validation_slice if conf.validation_slice in slices else None
-    ilp = ilp or kcover.KCoverConfig(time_limit=60.0)
+    ilp = ilp or kcover.KCoverConfig()
     records, methods_report = study(
         out, world, slices, methods, budgets, seeds, train_overrides, ilp, timings, val_slice, conf.cameras,
         parallel=parallel,
@@ -320,7 +341,7 @@ def main(argv=None):
     parser.add_argument(
         "dataset", nargs="*", default=["synthetic"], help="synthetic (default), samples, or Extended CMU Seasons slices"
     )
-    parser.add_argument("--preset", default="small", choices=sorted(synth.PRESETS))
+    parser.add_argument("--preset", choices=sorted(synth.PRESETS), help="synthetic world preset (default small)")
     parser.add_argument("--world-seed", type=int, default=0)
     parser.add_argument("--seeds", type=int_list, help="selection and training seeds (default 0,1,2; --quick 0)")
     parser.add_argument(
@@ -334,7 +355,14 @@ def main(argv=None):
         "--world-config", type=Path, help="JSON file of world fields to change (passed to dglmapsparse synth --config)"
     )
     parser.add_argument("--train-config", type=Path, help="JSON file of TrainConfig fields to change for the GNN")
-    parser.add_argument("--ilp-time-limit", type=float, default=60.0, help="seconds per ILP solve (CBC)")
+    parser.add_argument(
+        "--ilp-max-nodes", type=int, default=kcover.MAX_NODES, help="branch-and-bound nodes per ILP solve (cbc, highs):"
+        " the limit that decides a result, the same on any machine"
+    )  # fmt: skip
+    parser.add_argument(
+        "--ilp-time-limit", type=float, default=kcover.KCoverConfig.time_limit, help="seconds per ILP solve, every"
+        " solver: a safety stop that fails the run, never what decides a selection"
+    )  # fmt: skip
     parser.add_argument(
         "--ilp-solver", choices=kcover.SOLVERS, help="K-Cover solver of the labels and the ILP baselines (default: per"
         f" preset, {', '.join(f'{k}: {v}' for k, v in ILP_SOLVERS.items())}; otherwise cbc)"
@@ -354,18 +382,24 @@ def main(argv=None):
         parser.error(f"--jobs {args.jobs}: give 1 or more workers")
     if args.jobs and args.scheduler:
         parser.error("--jobs and --scheduler: give one (--jobs starts a local cluster, --scheduler uses a running one)")
+    if args.quick and args.preset not in (None, "tiny"):
+        parser.error(f"--quick runs the tiny preset: drop --preset {args.preset} or --quick")
+    if args.table1 and args.methods:
+        parser.error("--table1 is --methods all: give one of them")
     datasets = args.dataset
     is_cmu = all(re.fullmatch(r"slice\d+", d) for d in datasets)
     if not is_cmu and (len(datasets) != 1 or datasets[0] not in ("synthetic", "samples")):
         parser.error(f"dataset: {' '.join(datasets)}: give synthetic, samples, or slice names (slice4 slice3 ...)")
     if datasets == ["samples"]:
+        if args.jobs or args.scheduler:
+            parser.error("samples runs in this process: --jobs and --scheduler are for the synthetic and CMU studies")
         out = (args.out or ROOT / "runs" / "samples").absolute()
         with locked_run(out):
             return samples.main(out)
     quick_methods = [*ALL, *gnn_study.BEYOND_PAPER]  # --quick: every row, those beyond the paper too
     methods = list(ALL) if args.table1 else args.methods or (quick_methods if args.quick else list(DEFAULT_METHODS))
     seeds = args.seeds or ([0] if args.quick else [0, 1, 2])
-    preset = "tiny" if args.quick else args.preset
+    preset = "tiny" if args.quick else args.preset or "small"
     try:
         overrides = config.read_json(args.train_config) if args.train_config else None
         for m in methods:
@@ -378,7 +412,9 @@ def main(argv=None):
             out = (args.out or ROOT / "runs" / f"cmu-{'-'.join(slices)}").absolute()
             budgets = args.budgets or BUDGETS["tiny" if args.quick else "cmu"]
             cmu.check(args.data.absolute(), slices, conf)  # before the run folder exists
-            ilp = kcover.KCoverConfig(time_limit=args.ilp_time_limit, solver=args.ilp_solver or "cbc")
+            ilp = kcover.KCoverConfig(
+                max_nodes=args.ilp_max_nodes, time_limit=args.ilp_time_limit, solver=args.ilp_solver or "cbc"
+            )
             with jobs.executor(args.jobs, args.scheduler) as parallel, locked_run(out):
                 return cmu_run(
                     out, args.data.absolute(), slices, methods, budgets, seeds, overrides, ilp, conf, parallel
@@ -388,8 +424,9 @@ def main(argv=None):
         out = (args.out or ROOT / "runs" / f"synthetic-{preset}-{args.world_seed}{tag}").absolute()
         budgets = args.budgets or BUDGETS[preset]
         ilp = kcover.KCoverConfig(
-            time_limit=args.ilp_time_limit, solver=args.ilp_solver or ILP_SOLVERS.get(preset, "cbc")
-        )
+            max_nodes=args.ilp_max_nodes, time_limit=args.ilp_time_limit,
+            solver=args.ilp_solver or ILP_SOLVERS.get(preset, "cbc"),
+        )  # fmt: skip
         # a scheduler that is not there fails before any work; a second run on this folder is refused
         with jobs.executor(args.jobs, args.scheduler) as parallel, locked_run(out):
             synthetic_run(
@@ -397,6 +434,9 @@ def main(argv=None):
             )  # fmt: skip
     except InputError as e:
         sys.exit(f"run_experiment: error: {e}")
+    except RuntimeError as e:  # a failed stage or solve: one line, exit 1 (an input error is 2)
+        print(f"run_experiment: failed: {e}", file=sys.stderr)
+        sys.exit(1)
 
 
 if __name__ == "__main__":

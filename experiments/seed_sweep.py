@@ -3,7 +3,7 @@
     python experiments/seed_sweep.py [--seeds 0,1,2,3,4] [--preset small] [--world-config FILE]
                                      [--budgets 125,...,4000] [--ilp-budgets 125,250,500] [--selection-seeds 0,1,2]
                                      [--gnn gat-sum] [--gnn-seeds 0] [--sizes range|paper] [--ilp-solver S]
-                                     [--ilp-time-limit 60]
+                                     [--ilp-max-nodes 1000] [--ilp-time-limit 3600]
                                      [--runs DIR]
 
 Per world seed it runs the study of ``run_experiment.py`` (generate, localize, graph, labels;
@@ -48,13 +48,15 @@ KEYS = list(evaluate.THRESHOLDS)
 
 
 def study(out, preset, seed, budgets, ilp_budgets, config=None, selection_seeds=(0, 1, 2), gnn=(), gnn_seeds=(0,),
-          solver=None, time_limit=60.0):  # fmt: skip
+          solver=None, time_limit=kcover.KCoverConfig.time_limit, max_nodes=kcover.MAX_NODES):  # fmt: skip
     """The baselines study of one world seed; returns its records (results.json)."""
     world = out / "world"
     stage(f"synth {preset} {seed}", world, lambda: synth.main(preset, seed, world, config=config), {})
     synth.check_same_world(world, preset, seed, config)
     slices = sorted(json.loads((world / "world.json").read_text())["slices"])
-    conf = kcover.KCoverConfig(solver=solver or ILP_SOLVERS.get(preset, "cbc"), time_limit=time_limit)
+    conf = kcover.KCoverConfig(
+        solver=solver or ILP_SOLVERS.get(preset, "cbc"), time_limit=time_limit, max_nodes=max_nodes
+    )
     timings = {}
     val_slice = baselines.validation_slice(slices)
     for name in slices:
@@ -148,15 +150,17 @@ def world_table(rows):
 
 
 def main(seeds, preset, budgets, ilp_budgets, runs, config=None, selection_seeds=(0, 1, 2), gnn=(), gnn_seeds=(0,),
-         sizes="range", solver=None, time_limit=60.0):  # fmt: skip
+         sizes="range", solver=None, time_limit=kcover.KCoverConfig.time_limit,
+         max_nodes=kcover.MAX_NODES):  # fmt: skip
     rows, worlds = [], []
     for seed in seeds:
         tag = f"-{Path(config).stem}" if config else ""
         out = (runs / f"synthetic-{preset}-{seed}{tag}").absolute()
         out.mkdir(parents=True, exist_ok=True)
         records, info = study(
-            out, preset, seed, budgets, ilp_budgets, config, selection_seeds, gnn, gnn_seeds, solver, time_limit
-        )
+            out, preset, seed, budgets, ilp_budgets, config, selection_seeds, gnn, gnn_seeds, solver, time_limit,
+            max_nodes,
+        )  # fmt: skip
         # with fewer ILP budgets, Random's curves (which reach the largest budget) bound the
         # range, as they do in the full study, so the sizes are the full study's
         upper = "random" if ilp_budgets != budgets else None
@@ -201,7 +205,12 @@ if __name__ == "__main__":
         " the full map (paper, as table1.md)",
     )
     parser.add_argument("--ilp-solver", choices=kcover.SOLVERS, help="labels' and ILPs' solver (default: per preset)")
-    parser.add_argument("--ilp-time-limit", type=float, default=60.0, help="seconds per ILP solve, as the study's")
+    parser.add_argument(
+        "--ilp-max-nodes", type=int, default=kcover.MAX_NODES, help="nodes per ILP solve, as the study's"
+    )
+    parser.add_argument(
+        "--ilp-time-limit", type=float, default=kcover.KCoverConfig.time_limit, help="seconds: the ILPs' safety stop"
+    )
     parser.add_argument("--runs", type=Path, default=ROOT / "runs", help="folder of the run folders")
     args = parser.parse_args()
     budgets = args.budgets or BUDGETS[args.preset]
@@ -212,6 +221,6 @@ if __name__ == "__main__":
         if unknown:
             raise InputError("--gnn", f"unknown method(s) {unknown}; choose from {','.join(gnn_study.METHODS)}")
         main(args.seeds, args.preset, budgets, ilp_budgets, args.runs, args.world_config, args.selection_seeds, gnn,
-             args.gnn_seeds, args.sizes, args.ilp_solver, args.ilp_time_limit)  # fmt: skip
+             args.gnn_seeds, args.sizes, args.ilp_solver, args.ilp_time_limit, args.ilp_max_nodes)  # fmt: skip
     except InputError as e:
         sys.exit(f"seed_sweep: error: {e}")

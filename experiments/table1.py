@@ -86,6 +86,36 @@ def measured(records, at):
     return out
 
 
+def limited(records, at):
+    """{method: bool per size}: whether an ILP solve behind the cell stopped at its node limit (any
+    record of the method's curves that the size is interpolated between, ``ilp_status``)."""
+    marks = {}
+    for r in records:
+        if r["method"] != "full" and r.get("recall"):
+            marks.setdefault(r["method"], np.zeros(len(at), bool))
+    curves = {}
+    for r in records:
+        if r["method"] in marks:
+            curves.setdefault((r["method"], r.get("slice"), r.get("seed")), []).append(r)
+    for (method, _, _), rs in curves.items():
+        rs = sorted(rs, key=lambda r: r["n_kpts"])
+        x = np.array([r["n_kpts"] for r in rs], dtype=np.float64)
+        hit = np.array([r.get("ilp_status") == "node limit" for r in rs])
+        lo = np.clip(np.searchsorted(x, at, "right") - 1, 0, len(x) - 1)
+        hi = np.clip(np.searchsorted(x, at, "left"), 0, len(x) - 1)
+        marks[method] |= hit[lo] | hit[hi]
+    return marks
+
+
+def labels_line(run):
+    """The training labels' K-Cover solves (graphs/*/labels_train.json): status and gap per slice."""
+    docs = {p.parent.name: json.loads(p.read_text()) for p in sorted(Path(run).glob("graphs/*/labels_train.json"))}
+    if not docs:
+        return []
+    parts = [f"{name} {d['status']} (gap {d['gap']:.2%})" for name, d in docs.items()]
+    return [f"The GNNs' training labels (K-Cover on the training queries): {', '.join(parts)}.", ""]
+
+
 def _cell(mean, spread):
     if np.isnan(mean):
         return "–"
@@ -133,9 +163,17 @@ def markdown(records, methods=None, paper=None, setting="synthetic", training=No
         "",
         *_header(at, lambda x: f"{int(x):,}"),
     ]
+    marks = limited(records, at)
     for m in present:
-        cells = [_cell(got[k][m][0][j], got[k][m][1][j]) for k in KEYS for j in range(len(at))]
+        cells = [
+            _cell(got[k][m][0][j], got[k][m][1][j]) + (" *" if marks[m][j] else "")
+            for k in KEYS
+            for j in range(len(at))
+        ]
         lines.append(f"| {ROWS[m]} | " + " | ".join(cells) + " |")
+    if any(marks[m].any() for m in present):
+        lines += ["", "\\* an ILP solve behind the cell stopped at its branch-and-bound node limit with its best"
+                  " selection (the same on any machine; `ilp_status` and `ilp_gap` in results.json)."]  # fmt: skip
     lines += ["", f"# Table 1 of the paper ({paper['source']})", ""]
     lines += [f"> {paper['caption']}" if paper.get("caption") else "(caption not copied)", ""]
     lines += _header(paper["sizes_kpts"], lambda x: f"{x / 1e4:g} × 10⁴")
@@ -391,6 +429,8 @@ def main(run, methods=None, setting=None):
     records = json.loads((run / "results.json").read_text())
     setting = setting or ("synthetic" if (run / "world" / "world.json").is_file() else "cmu")
     lines, at, got = markdown(records, methods, setting=setting, training=training_settings(run))
+    first = lines.index("") if "" in lines else len(lines)
+    lines = lines[: first + 1] + labels_line(run) + lines[first + 1 :]
     (run / "table1.md").write_text("\n".join(lines) + "\n")
     summary = {k: {m: dict(mean=v[0].tolist(), spread=v[1].tolist(), seeds=v[2]) for m, v in d.items()}
                for k, d in got.items()}  # fmt: skip

@@ -224,6 +224,17 @@ def test_bad_study_options(tmp_path):
         assert result.returncode == 2 and "--budgets" in result.stderr and "at least 1" in result.stderr
     result = run(tmp_path / "x", "--seeds", "a")
     assert result.returncode == 2 and "not a comma-separated list of integers" in result.stderr
+    # options that another would silently override, or that do nothing where given, are refused
+    for args, problem in [
+        (("--preset", "small"), "--quick runs the tiny preset: drop --preset small or --quick"),
+        (("--table1", "--methods", "random"), "--table1 is --methods all: give one of them"),
+    ]:
+        result = run(tmp_path / "x", *args)
+        assert result.returncode == 2 and problem in result.stderr, result.stderr
+    for extra in (("--jobs", "2"), ("--scheduler", "tcp://127.0.0.1:9")):
+        result = run_cmd(tmp_path / "x", "samples", *extra)
+        assert result.returncode == 2 and "samples runs in this process" in result.stderr, result.stderr
+    assert "--ilp-time-limit" in (help_text := run_cmd(tmp_path / "x", "--help").stdout) and "(CBC)" not in help_text
     assert not (tmp_path / "x").exists()
 
 

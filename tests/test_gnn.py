@@ -312,10 +312,13 @@ def test_train_score_select_sparsify_cli(trainable, val, synth_tiny, tmp_path):
 def test_validation_at_a_fraction_of_the_maps_kpts(trainable, val, tmp_path):
     scores = np.random.default_rng(0).random(500)
     n_obs = np.random.default_rng(1).integers(1, 20, 500)
-    for target in (10, 700, 3000):
+    for target in (30, 700, 3000, 10**6):
         n = select_points.points_for_kpts(scores, n_obs, target, seed=3)
-        assert n_obs[select_points.gnn_points(scores, n, 3)].sum() <= target
-        assert n == 500 or n_obs[select_points.gnn_points(scores, n + 1, 3)].sum() > target or n == 1
+        assert n_obs[select_points.gnn_points(scores, n, 3)].sum() <= target  # it fits
+        assert n == 500 or n_obs[select_points.gnn_points(scores, n + 1, 3)].sum() > target  # one more does not
+    assert select_points.points_for_kpts(scores, n_obs, 10**6, seed=3) == 500
+    with pytest.raises(InputError, match="not even one point fits in 0.5 kpts"):  # checked, not a silent 1
+        select_points.points_for_kpts(scores, n_obs, 0.5, seed=3)
 
     fraction = 0.2
     g, _ = G.load_graph(trainable)

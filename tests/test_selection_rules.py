@@ -63,7 +63,7 @@ def test_rules_from_the_cli(scored, tmp_path, rule):
     assert list(sel.points) == list(outs[1].points)  # same scores and seed, same selection
     kept = np.asarray(visibility[:, sel.points].sum(axis=1)).ravel()
     has = np.diff(visibility.tocsr().indptr) > 0
-    if rule == "best":  # the n highest scores, whatever --floor says
+    if rule == "best":  # the n highest scores
         assert sel.info["floor"] == 0 and values[sel.points].min() >= np.delete(values, sel.points).max()
     elif rule == "top":
         f = sel.info["floor"]
@@ -97,3 +97,12 @@ def test_rules_refuse_another_maps_scores_and_other_methods(scored, tmp_path):
     result = run_cli("select", "--method", "random", "--rule", "top", "--graph", graph, "--n-desired", 10,
                      "--out", tmp_path / "r.json")  # fmt: skip
     assert result.returncode == 2 and "--rule" in result.stderr and not (tmp_path / "r.json").exists()
+    # --floor acts on rule top alone: given to another rule or method it is refused, not ignored
+    for extra in (["--method", "gnn", "--rule", "best", "--scores", path], ["--method", "gnn", "--scores", path],
+                  ["--method", "ilp-map"]):  # fmt: skip
+        result = run_cli("select", *extra, "--floor", 5, "--graph", graph, "--n-desired", 10, "--out", tmp_path / "f")
+        assert (
+            result.returncode == 2 and "--floor: only --method gnn --rule top keeps a per-image floor" in result.stderr
+        )
+        assert len(result.stderr.strip().splitlines()) == 1 and not (tmp_path / "f").exists()
+    assert "ilp-query (K-Cover ILP) or gnn (scores)" in run_cli("--help").stdout  # select's help names every method
