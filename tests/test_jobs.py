@@ -78,38 +78,92 @@ def test_a_scheduler_that_is_not_there_is_one_line(tmp_path):
     assert r.returncode == 2 and "give one" in r.stderr
 
 
-def test_study_on_a_scheduler_started_by_hand_gives_the_sequential_results(tmp_path):
-    """The README's steps: dask scheduler, dask worker (PYTHONPATH=experiments), --scheduler ADDRESS."""
-    bin_dir = Path(sys.executable).parent
-    env = {**os.environ, "PYTHONPATH": str(ROOT / "experiments"), "DGLBACKEND": "pytorch"}
-    scheduler_file = tmp_path / "scheduler.json"
-    procs = [subprocess.Popen([bin_dir / "dask", "scheduler", "--scheduler-file", scheduler_file, "--port", "0",
-                               "--no-dashboard"], cwd=ROOT, env=env, stdout=subprocess.DEVNULL,
-                              stderr=subprocess.DEVNULL, start_new_session=True)]  # fmt: skip
+def readme_line(start):
+    """The README's command line that starts with ``start``, as a user types it (its comment and a
+    trailing ``&`` left off, HOST this machine)."""
+    lines = [line for line in (ROOT / "README.md").read_text().splitlines() if line.startswith(start)]
+    assert len(lines) == 1, (start, lines)
+    line = lines[0].split("  #")[0].strip()
+    return line.removesuffix("&").strip().replace("HOST", "127.0.0.1")
+
+
+def wait_for_workers(address, n, seconds=120):
+    from distributed import Client
+
+    deadline = time.time() + seconds
+    while time.time() < deadline:
+        try:
+            with Client(address, timeout="5s") as client:
+                if len(client.scheduler_info(n_workers=-1)["workers"]) >= n:
+                    return
+        except (OSError, TimeoutError):
+            pass
+        time.sleep(1)
+    raise AssertionError(f"no {n} workers at {address} within {seconds} s")
+
+
+def test_two_studies_at_once_on_a_scheduler_started_as_the_readme_says(tmp_path):
+    """The README's three lines, exactly: a scheduler, two workers, and two studies with other
+    --out and world seeds on it at once. Each gives its own sequential run's records (their tasks'
+    keys carry a token of their run: the same stage names no longer hand one study's task to the
+    other, which exited 0 with an empty results.json)."""
+    scheduler = readme_line("PYTHONPATH=experiments .venv/bin/dask scheduler")
+    worker = readme_line("PYTHONPATH=experiments DASK_CONFIG=experiments/dask.yaml .venv/bin/dask worker")
+    study = readme_line("experiments/run_experiment.sh --scheduler")
+    address = study.split("--scheduler ")[1].split()[0]
+    procs = [subprocess.Popen(["bash", "-c", f"exec env {line}"], cwd=ROOT, stdout=subprocess.DEVNULL,
+                              stderr=subprocess.DEVNULL, start_new_session=True)  # fmt: skip
+             for line in (scheduler, worker)]
+    args = "--quick --methods random,ilp-map,gat-sum --budgets 5,100"
     try:
-        for _ in range(120):
-            if scheduler_file.is_file() and scheduler_file.stat().st_size:
-                break
-            time.sleep(0.5)
-        address = json.loads(scheduler_file.read_text())["address"]
-        worker_env = {**env, "DASK_CONFIG": str(ROOT / "experiments" / "dask.yaml")}
-        procs.append(subprocess.Popen([bin_dir / "dask", "worker", address, "--nworkers", "2", "--nthreads", "1",
-                                       "--no-dashboard"], cwd=ROOT, env=worker_env, stdout=subprocess.DEVNULL,
-                                      stderr=subprocess.DEVNULL, start_new_session=True))  # fmt: skip
-        args = ("--quick", "--methods", "random,ilp-map,gat-sum", "--budgets", "5,100")
-        on_cluster = run_cmd(tmp_path / "cluster", *args, "--scheduler", address)
-        assert on_cluster.returncode == 0, on_cluster.stderr[-3000:]
-        assert "[jobs] 2 Dask worker(s) at " + address in on_cluster.stderr
-        assert "warning" not in on_cluster.stderr  # DASK_CONFIG unset the nannies' memory trimming
+        wait_for_workers(address, 2)
+        running = {
+            seed: subprocess.Popen(["bash", "-c", f"{study} {args} --world-seed {seed} --out {tmp_path / str(seed)}"],
+                                   cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)  # fmt: skip
+            for seed in (4242, 4243)
+        }
+        done = {seed: p.communicate(timeout=2400) for seed, p in running.items()}
+        for seed, p in running.items():
+            assert p.returncode == 0, done[seed][1][-3000:]
+            assert f"[jobs] 2 Dask worker(s) at {address}" in done[seed][1] and "warning" not in done[seed][1]
     finally:
         for p in procs:
             os.killpg(p.pid, signal.SIGTERM)
-    alone = run_cmd(tmp_path / "alone", *args)
-    assert alone.returncode == 0, alone.stderr[-3000:]
-    records = [json.loads((tmp_path / name / "results.json").read_text()) for name in ("cluster", "alone")]
-    assert comparable(records[0]) == comparable(records[1]) and len(records[0]) == 7
-    for name in ("table1.json", "table1.md"):
-        assert (tmp_path / "cluster" / name).read_text() == (tmp_path / "alone" / name).read_text(), name
+    for seed in (4242, 4243):
+        alone = run_cmd(tmp_path / f"alone-{seed}", *args.split(), "--world-seed", seed)
+        assert alone.returncode == 0, alone.stderr[-3000:]
+        records = [json.loads((tmp_path / name / "results.json").read_text()) for name in (str(seed), f"alone-{seed}")]
+        assert comparable(records[0]) == comparable(records[1]) and len(records[0]) == 7, seed
+        for name in ("table1.json", "table1.md"):
+            assert (tmp_path / str(seed) / name).read_text() == (tmp_path / f"alone-{seed}" / name).read_text()
+    assert comparable(records[0]) != comparable(
+        json.loads((tmp_path / "4242" / "results.json").read_text())
+    )  # two worlds, two studies
+
+
+def sleep_then_write(path, seconds):
+    time.sleep(seconds)
+    Path(path).write_text("written after the run failed")
+
+
+def test_a_failed_run_leaves_no_task_writing_on_the_scheduler(tmp_path):
+    """--scheduler: when the driver fails, its queued tasks are cancelled and the workers running
+    one are restarted, so nothing goes on writing into the run folder."""
+    from distributed import LocalCluster
+
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
+        with pytest.raises(RuntimeError, match="the driver fails"):
+            with jobs.executor(scheduler=cluster.scheduler_address, modules=()) as ex:
+                running = ex.submit(sleep_then_write, tmp_path / "running.txt", 4, key="running")
+                queued = ex.submit(sleep_then_write, tmp_path / "queued.txt", 0, key="queued")
+                assert running.key.startswith("running-") and running.key != "running"  # the run's token
+                deadline = time.time() + 60
+                while not any(ex.client.processing().values()) and time.time() < deadline:
+                    time.sleep(0.1)
+                raise RuntimeError("the driver fails")
+        time.sleep(6)  # past the running task's end, had it gone on
+        assert not (tmp_path / "running.txt").exists() and not (tmp_path / "queued.txt").exists()
+        assert queued.cancelled() or queued.status in ("cancelled", "lost")
 
 
 def test_workers_that_trim_memory_are_named_with_the_config_that_stops_it(tmp_path, monkeypatch, capsys):
