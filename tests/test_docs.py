@@ -70,3 +70,27 @@ def test_the_anchor_rule(tmp_path):
     probe = tmp_path / "probe.md"
     probe.write_text("# Table 1 and the paper's figures\n## Scale: 0.25-2x, `--scale`\n## Scale: 0.25-2x, `--scale`\n")
     assert anchors(probe) == {"table-1-and-the-papers-figures", "scale-025-2x---scale", "scale-025-2x---scale-1"}
+
+
+def test_the_readme_headline_is_the_released_default_run():
+    """The README's Table 1 is the one ``experiments/headline.py`` makes from the released copy of
+    the default run (data/studies/small-w0/table1.json), and that copy's table1.md shows the same
+    cells: the headline says what the default command gave, not an older run."""
+    import json
+    import sys
+
+    sys.path.insert(0, str(ROOT / "experiments"))
+    import headline
+
+    study = ROOT / "data" / "studies" / "small-w0"
+    doc = json.loads((study / "table1.json").read_text())
+    lines = headline.table(doc)
+    text = README.read_text()
+    assert "\n".join(lines) in text, "README.md's headline table is not data/studies/small-w0's"
+    assert "data/studies/small-w0" in text
+    md = (study / "table1.md").read_text()
+    gat = doc["recall"]["0.25m_2deg"]["gat-sum"]
+    assert f"{gat['mean'][0]:.3f} ± {gat['spread'][0]:.3f}" in md.split("# Table 1 of the paper")[0]
+    records = json.loads((study / "results.json").read_text())
+    assert {r["method"] for r in records} == {"full", *headline.COLUMNS}
+    assert all(not r["eval"].startswith("/") for r in records)  # folders relative to the run
