@@ -135,6 +135,18 @@ def collect(out):
     return records
 
 
+def missing_records(records, methods, budgets, seeds, test_slices):
+    """The (method, slice, seed, budget) the study must have recorded and has not (the full maps
+    too: one per test slice)."""
+    got = {(r["method"], r["slice"], r["seed"], r["budget"]) for r in records}
+    got |= {("full", r["slice"], None, None) for r in records if r["method"] == "full"}
+    want = [("full", name, None, None) for name in test_slices]
+    for m in methods:
+        for seed in seeds[:1] if m in DETERMINISTIC else seeds:
+            want += [(m, name, seed, b) for name in test_slices for b in budgets]
+    return [w for w in want if w not in got]
+
+
 def plot(records, png):
     import matplotlib
 

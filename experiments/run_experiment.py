@@ -87,7 +87,7 @@ def study(out, world, slices, methods, budgets, seeds, train_overrides, ilp, tim
     shutil.rmtree(out / "tmp", ignore_errors=True)
     records = baselines.collect(out)
     test = [name for name in slices if name != val_slice]
-    missing = missing_records(records, methods, budgets, seeds, test)
+    missing = baselines.missing_records(records, methods, budgets, seeds, test)
     if missing:  # never a report (nor exit 0) without the records it is about
         raise RuntimeError(
             f"{out / 'results.json'}: {len(missing)} of the study's records are missing, e.g. {missing[0]}: a stage"
@@ -114,18 +114,6 @@ def study(out, world, slices, methods, budgets, seeds, train_overrides, ilp, tim
         report += gnn_section(out, gnn, seeds, test, records, preset)
     report += figures.main(out, world)
     return records, report
-
-
-def missing_records(records, methods, budgets, seeds, test_slices):
-    """The (method, slice, seed, budget) the study must have recorded and has not (the full maps
-    too: one per test slice)."""
-    got = {(r["method"], r["slice"], r["seed"], r["budget"]) for r in records}
-    got |= {("full", r["slice"], None, None) for r in records if r["method"] == "full"}
-    want = [("full", name, None, None) for name in test_slices]
-    for m in methods:
-        for seed in seeds[:1] if m in baselines.DETERMINISTIC else seeds:
-            want += [(m, name, seed, b) for name in test_slices for b in budgets]
-    return [w for w in want if w not in got]
 
 
 def ilp_line(ilp):

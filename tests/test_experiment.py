@@ -257,13 +257,13 @@ def test_world_config_is_passed_through_and_a_different_world_is_not_reused(tmp_
 def test_a_study_missing_a_record_is_named():
     """What makes a study without its records fail (exit 1) instead of reporting and exiting 0."""
     sys.path.insert(0, str(ROOT / "experiments"))
-    import run_experiment
+    import baselines
 
     rec = [dict(method="full", slice="slice1", seed=None, budget=1570)]
     rec += [dict(method="random", slice="slice1", seed=s, budget=5) for s in (0, 1)]
     rec += [dict(method="ilp-map", slice="slice1", seed=0, budget=5)]
-    assert run_experiment.missing_records(rec, ["random", "ilp-map"], [5], [0, 1], ["slice1"]) == []
-    assert run_experiment.missing_records(rec, ["random", "gat-sum"], [5, 20], [0, 1], ["slice1", "slice2"])[:3] == [
+    assert baselines.missing_records(rec, ["random", "ilp-map"], [5], [0, 1], ["slice1"]) == []
+    assert baselines.missing_records(rec, ["random", "gat-sum"], [5, 20], [0, 1], ["slice1", "slice2"])[:3] == [
         ("full", "slice2", None, None), ("random", "slice1", 0, 20), ("random", "slice2", 0, 5)
     ]  # fmt: skip
-    assert len(run_experiment.missing_records([], ["random"], [5], [0], ["slice1"])) == 2  # nothing at all
+    assert len(baselines.missing_records([], ["random"], [5], [0], ["slice1"])) == 2  # nothing at all
