@@ -328,7 +328,10 @@ def _solve_cbc(a, q, n_desired, conf):
     cmd = pulp.COIN_CMD(path=pulp.PULP_CBC_CMD.pulp_cbc_path, msg=False)
     with tempfile.TemporaryDirectory(prefix="dglmapsparse-cbc-") as tmp:
         mps, sol, log = (str(Path(tmp) / f"kcover.{ext}") for ext in ("mps", "sol", "log"))
-        variables, variable_names, constraint_names, _ = prob.writeMPS(mps, rename=1)
+        try:
+            variables, variable_names, constraint_names, _ = prob.writeMPS(mps, rename=1)
+        except pulp.PulpError as e:  # not a traceback: one line, as every failure
+            raise SolverFailed(f"PuLP could not write the model for CBC ({e})") from e
         args = [cmd.path, mps, "-ratio", repr(conf.mip_rel_gap), "-maxNodes", str(conf.max_nodes), "-solve",
                 "-printingOptions", "all", "-solution", sol]  # fmt: skip
         code = run_cbc(args, log, conf.time_limit)
@@ -336,7 +339,10 @@ def _solve_cbc(a, q, n_desired, conf):
         if code != 0 or not Path(sol).is_file():
             last = next((line for line in reversed(text.splitlines()) if line.strip()), "no output")
             raise SolverFailed(f"CBC exited {code} without a solution ({last.strip()})")
-        status, values, *_, sol_status = cmd.readsol_MPS(sol, prob, variables, variable_names, constraint_names)
+        try:
+            status, values, *_, sol_status = cmd.readsol_MPS(sol, prob, variables, variable_names, constraint_names)
+        except (pulp.PulpError, ValueError, IndexError) as e:
+            raise SolverFailed(f"CBC's solution file could not be read ({type(e).__name__}: {e})") from e
     t2 = time.perf_counter()
     prob.assignVarsVals(values)
     prob.assignStatus(status, sol_status)

@@ -8,6 +8,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -256,3 +257,22 @@ def test_select_without_incumbent_fails_with_exit_code_1(tiny_graph, tmp_path, m
         ["select", "--method", "ilp-map", "--graph", str(tiny_graph), "--n-desired", "50", "--out", str(out)]
     )
     assert code == 1 and not out.exists()
+
+
+def test_cbc_failing_is_one_line_and_exit_1(tiny_graph, tmp_path, monkeypatch, capsys):
+    """CBC exiting without a solution (PuLP's own call raised PulpSolverError, a traceback past the
+    CLI's handler) is one `failed:` line naming its last output, exit 1, no selection written."""
+    from dglmapsparse import cli
+
+    def crash(args, log, seconds):
+        Path(log).write_text("Coin0001I something\nsegmentation fault\n")
+        return 139
+
+    monkeypatch.setattr(kcover, "run_cbc", crash)
+    out = tmp_path / "s.json"
+    code = cli.main(
+        ["select", "--method", "ilp-map", "--graph", str(tiny_graph), "--n-desired", "50", "--out", str(out)]
+    )
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 1 and not out.exists()
+    assert err == ["dglmapsparse select: failed: CBC exited 139 without a solution (segmentation fault)"]
