@@ -16,8 +16,9 @@ arguments may be other futures (a task starts when they are done), ``gather(futu
 results. The sequential one runs each task as it is submitted, so a run without ``--jobs`` runs
 its stages in the order it always did. A Dask task's key is its stage's name and a token of this
 run: two studies on one scheduler (another ``--out``, or the same one rerun) never share a task.
-When the run fails or is interrupted, its tasks are cancelled and the workers still running one
-are restarted (their nannies start fresh ones), so nothing keeps writing into its run folder.
+When the run fails or is interrupted, its tasks are cancelled and the worker processes still
+running one are ended (their nannies start fresh ones), so nothing keeps writing into its run
+folder.
 
 May import: nothing of the study's scripts (the tasks' functions are passed in).
 """
@@ -86,8 +87,10 @@ class DaskJobs:
         return self.client.gather(list(futures))
 
     def stop(self):
-        """Cancel this run's unfinished tasks and restart the workers still running one: a task
-        cannot be stopped inside its worker, and would go on writing into the run folder."""
+        """Cancel this run's unfinished tasks and end the worker processes still running one: a
+        task cannot be stopped inside its worker's thread (a cancelled one runs to its end, and
+        would go on writing into the run folder), and a graceful restart waits for it. Their
+        nannies start fresh workers; a worker started without a nanny stays down."""
         pending = [f for f in self.futures if not f.done()]
         if not pending:
             return []
@@ -95,11 +98,9 @@ class DaskJobs:
         busy = sorted(w for w, ks in self.client.processing().items() if keys & set(ks))
         self.client.cancel(pending, force=True)
         if busy:
-            try:
-                self.client.restart_workers(busy, timeout=60)
-            except Exception as e:  # workers without a nanny cannot be restarted
-                print(f"[jobs] warning: could not restart the worker(s) {', '.join(busy)} still running this run's"
-                      f" tasks ({type(e).__name__}: {e}); stop them by hand", file=sys.stderr, flush=True)  # fmt: skip
+            self.client.run(_exit_now, workers=busy, wait=False)
+            print(f"[jobs] ended {len(busy)} worker(s) still running this run's tasks: {', '.join(busy)}",
+                  file=sys.stderr, flush=True)  # fmt: skip
         return busy
 
 
@@ -189,6 +190,12 @@ def _dotted(tree, prefix=""):
         else:
             flat[f"{prefix}{k}"] = v
     return flat
+
+
+async def _exit_now():
+    """Run by ``DaskJobs.stop`` in a worker's event loop (beside the task's thread): end it now
+    (a coroutine: Dask runs one without waiting for its answer, which never comes)."""
+    os._exit(1)
 
 
 def _environ(name):

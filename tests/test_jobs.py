@@ -141,29 +141,36 @@ def test_two_studies_at_once_on_a_scheduler_started_as_the_readme_says(tmp_path)
     )  # two worlds, two studies
 
 
-def sleep_then_write(path, seconds):
+def sleep_then_write(path, seconds, started=None):
+    if started:
+        Path(started).write_text("running")
     time.sleep(seconds)
     Path(path).write_text("written after the run failed")
 
 
 def test_a_failed_run_leaves_no_task_writing_on_the_scheduler(tmp_path):
-    """--scheduler: when the driver fails, its queued tasks are cancelled and the workers running
-    one are restarted, so nothing goes on writing into the run folder."""
+    """--scheduler: when the driver fails, its queued tasks are cancelled and the worker running one
+    is ended (its nanny starts a fresh one), so nothing goes on writing into the run folder."""
     from distributed import LocalCluster
 
+    before = dict(os.environ)  # a nanny sets OMP_NUM_THREADS=1 and more here as it spawns its worker
     with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
+        jobs._set_environ(before)  # later tests' subprocesses must not inherit them
         with pytest.raises(RuntimeError, match="the driver fails"):
             with jobs.executor(scheduler=cluster.scheduler_address, modules=()) as ex:
-                running = ex.submit(sleep_then_write, tmp_path / "running.txt", 4, key="running")
+                started = tmp_path / "started"
+                running = ex.submit(sleep_then_write, tmp_path / "running.txt", 4, started, key="running")
                 queued = ex.submit(sleep_then_write, tmp_path / "queued.txt", 0, key="queued")
                 assert running.key.startswith("running-") and running.key != "running"  # the run's token
-                deadline = time.time() + 60
-                while not any(ex.client.processing().values()) and time.time() < deadline:
+                deadline = time.time() + 120
+                while not started.exists() and time.time() < deadline:
                     time.sleep(0.1)
+                assert started.exists()  # the task's thread is inside it
                 raise RuntimeError("the driver fails")
-        time.sleep(6)  # past the running task's end, had it gone on
+        time.sleep(8)  # past the running task's end, had it gone on
         assert not (tmp_path / "running.txt").exists() and not (tmp_path / "queued.txt").exists()
         assert queued.cancelled() or queued.status in ("cancelled", "lost")
+    jobs._set_environ(before)
 
 
 def test_workers_that_trim_memory_are_named_with_the_config_that_stops_it(tmp_path, monkeypatch, capsys):

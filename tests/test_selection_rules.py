@@ -105,4 +105,5 @@ def test_rules_refuse_another_maps_scores_and_other_methods(scored, tmp_path):
             result.returncode == 2 and "--floor: only --method gnn --rule top keeps a per-image floor" in result.stderr
         )
         assert len(result.stderr.strip().splitlines()) == 1 and not (tmp_path / "f").exists()
-    assert "ilp-query (K-Cover ILP) or gnn (scores)" in run_cli("--help").stdout  # select's help names every method
+    help_text = " ".join(run_cli("--help").stdout.split())  # argparse wraps it to the terminal's width
+    assert "ilp-query (K-Cover ILP) or gnn (scores)" in help_text  # select's help names every method

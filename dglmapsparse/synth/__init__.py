@@ -130,8 +130,8 @@ def main(preset="tiny", seed=0, out="data/synthetic", triangulate=False, overrid
 def add_arguments(parser: argparse.ArgumentParser):
     parser.add_argument("--preset", choices=sorted(PRESETS), default="tiny")
     parser.add_argument(
-        "--seed", type=int, default=0, help="world seed: same seed, same world (byte-identical on one machine; the"
-        " pairs file's last digits may differ between BLAS kernels, its pairs do not)"
+        "--seed", type=int, default=0, help="world seed: same seed, same world (byte-identical with the same BLAS"
+        " kernels and threads; otherwise the pairs file's scores differ in their last digits, not its pairs)"
     )  # fmt: skip
     parser.add_argument("--out", required=True, help="output folder (one sub-folder per slice)")
     parser.add_argument(
