@@ -168,7 +168,7 @@ def _connect(jobs, scheduler):
 
     if scheduler:
         try:
-            return Client(scheduler, timeout="20s"), None
+            return Client(scheduler, timeout="10s"), None
         except (OSError, TimeoutError) as e:
             raise InputError(f"--scheduler {scheduler}", f"no Dask scheduler answers there ({type(e).__name__})")
     import dask.config

@@ -224,17 +224,30 @@ def test_bad_study_options(tmp_path):
         assert result.returncode == 2 and "--budgets" in result.stderr and "at least 1" in result.stderr
     result = run(tmp_path / "x", "--seeds", "a")
     assert result.returncode == 2 and "not a comma-separated list of integers" in result.stderr
-    # options that another would silently override, or that do nothing where given, are refused
+    assert not (tmp_path / "x").exists()
+
+
+def test_options_that_would_be_overridden_or_ignored_are_refused(tmp_path, capsys):
+    """In-process (argparse's own exit): an option another silently replaced, or one that did
+    nothing where it was given, is one line and exit 2."""
+    import pytest
+
+    sys.path.insert(0, str(ROOT / "experiments"))
+    import run_experiment
+
     for args, problem in [
-        (("--preset", "small"), "--quick runs the tiny preset: drop --preset small or --quick"),
+        (("--quick", "--preset", "small"), "--quick runs the tiny preset: drop --preset small or --quick"),
         (("--table1", "--methods", "random"), "--table1 is --methods all: give one of them"),
+        (("samples", "--jobs", "2"), "samples runs in this process"),
+        (("samples", "--scheduler", "tcp://127.0.0.1:9"), "samples runs in this process"),
     ]:
-        result = run(tmp_path / "x", *args)
-        assert result.returncode == 2 and problem in result.stderr, result.stderr
-    for extra in (("--jobs", "2"), ("--scheduler", "tcp://127.0.0.1:9")):
-        result = run_cmd(tmp_path / "x", "samples", *extra)
-        assert result.returncode == 2 and "samples runs in this process" in result.stderr, result.stderr
-    assert "--ilp-time-limit" in (help_text := run_cmd(tmp_path / "x", "--help").stdout) and "(CBC)" not in help_text
+        with pytest.raises(SystemExit) as e:
+            run_experiment.main(["--out", str(tmp_path / "x"), *args])
+        assert e.value.code == 2 and problem in capsys.readouterr().err, args
+    with pytest.raises(SystemExit):
+        run_experiment.main(["--help"])
+    help_text = " ".join(capsys.readouterr().out.split())
+    assert "--ilp-time-limit" in help_text and "(CBC)" not in help_text and "--ilp-max-nodes" in help_text
     assert not (tmp_path / "x").exists()
 
 

@@ -129,9 +129,16 @@ def test_two_studies_at_once_on_a_scheduler_started_as_the_readme_says(tmp_path)
     finally:
         for p in procs:
             os.killpg(p.pid, signal.SIGTERM)
+    cmd = [sys.executable, str(ROOT / "experiments" / "run_experiment.py"), *args.split()]
+    alone = {  # each study alone, in one process (the two at once: they share nothing)
+        seed: subprocess.Popen([*cmd, "--world-seed", str(seed), "--out", str(tmp_path / f"alone-{seed}")],
+                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)  # fmt: skip
+        for seed in (4242, 4243)
+    }
+    for seed, p in alone.items():
+        err = p.communicate(timeout=2400)[1]
+        assert p.returncode == 0, err[-3000:]
     for seed in (4242, 4243):
-        alone = run_cmd(tmp_path / f"alone-{seed}", *args.split(), "--world-seed", seed)
-        assert alone.returncode == 0, alone.stderr[-3000:]
         records = [json.loads((tmp_path / name / "results.json").read_text()) for name in (str(seed), f"alone-{seed}")]
         assert comparable(records[0]) == comparable(records[1]) and len(records[0]) == 7, seed
         for name in ("table1.json", "table1.md"):

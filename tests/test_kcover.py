@@ -118,29 +118,37 @@ def select_line(graph_dir, out, *extra):
 
 def test_a_limited_solve_gives_the_same_selection_on_a_loaded_single_core(small_graph, tmp_path):
     """ILP(map) on a small slice stops at its node limit (CBC and HiGHS); rerun on one core with
-    one thread, beside a process that keeps that core busy, it keeps the same selection."""
+    one thread, beside a process that keeps that core busy, it keeps the same selection. (The runs
+    go at once: the loaded ones on the first core, the references on the last.)"""
     env = {**os.environ, "DGLBACKEND": "pytorch"}
+    one_thread = {**env, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
+    cores = sorted(os.sched_getaffinity(0))
+    solvers = (("cbc", 20), ("highs", 2))
+    hog = subprocess.Popen(["taskset", "-c", str(cores[0]), sys.executable, "-c", "while True: pass"])
+
+    def start(solver, nodes, where, core, run_env):
+        out = tmp_path / f"{solver}-{where}.json"
+        cmd = ["taskset", "-c", str(core), *select_line(small_graph, out, "--solver", solver, "--max-nodes", nodes)]
+        return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=run_env), out
+
+    try:  # the references together on the last core; the loaded runs one at a time beside the hog
+        procs = {(solver, "alone"): start(solver, nodes, "alone", cores[-1], env) for solver, nodes in solvers}
+        done = {}
+        for solver, nodes in solvers:
+            p, out = start(solver, nodes, "loaded", cores[0], one_thread)
+            done[solver, "loaded"] = (p.communicate(timeout=600)[1], p.returncode, out)
+        done.update({key: (p.communicate(timeout=600)[1], p.returncode, out) for key, (p, out) in procs.items()})
+    finally:
+        hog.kill()
+        hog.wait()
     runs = {}
-    for solver, nodes in (("cbc", 20), ("highs", 2)):
-        for where in ("alone", "loaded"):
-            out = tmp_path / f"{solver}-{where}.json"
-            cmd, hog = select_line(small_graph, out, "--solver", solver, "--max-nodes", nodes), None
-            run_env = env
-            if where == "loaded":
-                cmd = ["taskset", "-c", "0", *cmd]
-                run_env = {**env, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
-                hog = subprocess.Popen(["taskset", "-c", "0", sys.executable, "-c", "while True: pass"])
-            try:
-                r = subprocess.run(cmd, capture_output=True, text=True, env=run_env, timeout=600)
-            finally:
-                if hog:
-                    hog.kill()
-                    hog.wait()
-            assert r.returncode == 0, r.stderr
-            assert f"{solver} stopped at its {nodes}-node limit" in r.stderr
-            doc = json.loads(out.read_text())
-            timed = ("seconds", "build_seconds", "solve_seconds")
-            runs[solver, where] = (doc["points"], {k: v for k, v in doc["info"].items() if k not in timed})
+    for (solver, where), (err, code, out) in done.items():
+        nodes = dict(solvers)[solver]
+        assert code == 0 and f"{solver} stopped at its {nodes}-node limit" in err, err
+        doc = json.loads(out.read_text())
+        timed = ("seconds", "build_seconds", "solve_seconds")
+        runs[solver, where] = (doc["points"], {k: v for k, v in doc["info"].items() if k not in timed})
+    for solver, _ in solvers:
         assert runs[solver, "alone"] == runs[solver, "loaded"], solver
         assert runs[solver, "alone"][1]["status"] == "node limit" and runs[solver, "alone"][1]["gap"] > 0
 

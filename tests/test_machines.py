@@ -29,10 +29,9 @@ def labels(run):
 
 def test_the_quick_study_on_one_loaded_core_gives_the_same_records(tmp_path):
     args = ("--quick", "--methods", "random,ilp-map,ilp-query,gat-sum", "--budgets", "5,20,100")
-    normal = run_cmd(tmp_path / "normal", *args)
-    assert normal.returncode == 0, normal.stderr[-3000:]
-    hog = subprocess.Popen(["taskset", "-c", "0", sys.executable, "-c", "while True: pass"])
-    try:
+    core = str(min(os.sched_getaffinity(0)))
+    hog = subprocess.Popen(["taskset", "-c", core, sys.executable, "-c", "while True: pass"])
+    try:  # both at once: the normal run as a user starts it, the other on the hog's core, one thread
         cmd = [
             sys.executable,
             str(ROOT / "experiments" / "run_experiment.py"),
@@ -40,12 +39,15 @@ def test_the_quick_study_on_one_loaded_core_gives_the_same_records(tmp_path):
             str(tmp_path / "loaded"),
             *args,
         ]
-        loaded = subprocess.run(["taskset", "-c", "0", *cmd], capture_output=True, text=True, timeout=2400,
-                                env={**os.environ, **ONE_THREAD})  # fmt: skip
+        loaded = subprocess.Popen(["taskset", "-c", core, *cmd], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                  text=True, env={**os.environ, **ONE_THREAD})  # fmt: skip
+        normal = run_cmd(tmp_path / "normal", *args)
+        loaded_err = loaded.communicate(timeout=2400)[1]
     finally:
         hog.kill()
         hog.wait()
-    assert loaded.returncode == 0, loaded.stderr[-3000:]
+    assert normal.returncode == 0, normal.stderr[-3000:]
+    assert loaded.returncode == 0, loaded_err[-3000:]
     runs = [json.loads((tmp_path / name / "results.json").read_text()) for name in ("normal", "loaded")]
     base = [comparable([r for r in records if r["method"] in BASELINES]) for records in runs]
     assert base[0] == base[1] and len(base[0]) == 1 + 3 * 3  # bit-equal: every field but times and folders

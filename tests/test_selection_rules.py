@@ -97,13 +97,22 @@ def test_rules_refuse_another_maps_scores_and_other_methods(scored, tmp_path):
     result = run_cli("select", "--method", "random", "--rule", "top", "--graph", graph, "--n-desired", 10,
                      "--out", tmp_path / "r.json")  # fmt: skip
     assert result.returncode == 2 and "--rule" in result.stderr and not (tmp_path / "r.json").exists()
-    # --floor acts on rule top alone: given to another rule or method it is refused, not ignored
+
+
+def test_floor_is_refused_off_rule_top_and_select_help_names_gnn(scored, tmp_path, capsys):
+    """--floor acts on rule top alone: given to another rule or method it is refused (one line,
+    exit 2, in-process through cli.main), not ignored."""
+    from dglmapsparse import cli
+
+    graph, path, _, _ = scored
     for extra in (["--method", "gnn", "--rule", "best", "--scores", path], ["--method", "gnn", "--scores", path],
                   ["--method", "ilp-map"]):  # fmt: skip
-        result = run_cli("select", *extra, "--floor", 5, "--graph", graph, "--n-desired", 10, "--out", tmp_path / "f")
-        assert (
-            result.returncode == 2 and "--floor: only --method gnn --rule top keeps a per-image floor" in result.stderr
-        )
-        assert len(result.stderr.strip().splitlines()) == 1 and not (tmp_path / "f").exists()
-    help_text = " ".join(run_cli("--help").stdout.split())  # argparse wraps it to the terminal's width
+        args = ["select", *extra, "--floor", 5, "--graph", graph, "--n-desired", 10, "--out", tmp_path / "f"]
+        assert cli.main([str(a) for a in args]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "--floor: only --method gnn --rule top keeps a per-image floor" in err[0]
+        assert not (tmp_path / "f").exists()
+    with pytest.raises(SystemExit):
+        cli.main(["--help"])
+    help_text = " ".join(capsys.readouterr().out.split())  # argparse wraps it to the terminal's width
     assert "ilp-query (K-Cover ILP) or gnn (scores)" in help_text  # select's help names every method
