@@ -353,12 +353,15 @@ def test_same_config_same_seed_byte_identical_and_world_json_is_the_full_config(
 # parameters needs a WORLD_VERSION bump (and the numbers in docs/ measured again).
 FROZEN = {
     # 3 (2026-12-20): the sessions dated in their seasons (Season.day); every file but the records and
-    # trajectories is as version 2 wrote it (FROZEN_TINY_FILES kept its digests)
+    # trajectories is as version 2 wrote it (FROZEN_TINY_FILES kept its digests). 2026-12-23: the
+    # configs gained issue 36's knobs (weather, view_change, facade_repeat, depth_noise) at their
+    # neutral values, which change no byte of any world (FROZEN_TINY_FILES unchanged, and
+    # tests/test_weather.py); hence new digests of the same worlds, at the same version
     "version": 3,
-    "small": "eb2419558feb51da24f28e3f547b1c55b9569557029ce834c8a988fbd32c0cd4",
-    "tiny": "2245e075984b38993d83647ae9643251624c6afd1f840cb6d8f04f365ce39a24",
-    "paper": "99e7d7543850a925da322c66b8ec89df2798b97d7e35faa8527f348f860694c3",
-    "dense": "7e767df4af9f4c1c528c9fda272f4afb89520c25524a57608ec0e2f4525061d2",  # v2 fixed 2026-12-18, before any GNN
+    "small": "780690013a32b0106cbf2440d6b2fc650a3c118a4da77a7c67226c48bc7b9631",
+    "tiny": "d4458a01c59f2683573b820b2fc322bb3d58abd5d62d60678b54a89c8452d1ad",
+    "paper": "cc62397dfacc45be853e855df3c41eac479f88d0e3842f521ddcc3d62c739aab",
+    "dense": "10a685505e53880b5949b43a1d1e1e314bf47bb37a73329e0e1dcb34b960d6fe",  # world fixed 2026-12-18
 }
 FROZEN_SLICES = {"small": 3, "tiny": 1, "paper": 1, "dense": 4}
 

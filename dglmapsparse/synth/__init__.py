@@ -65,6 +65,7 @@ from .presets import (
     Preset,
     Retrieval,
     Season,
+    Weather,
     WorldConfig,
     check,
     session_starts,
@@ -72,24 +73,35 @@ from .presets import (
 )
 from .retrieval import global_descriptors
 from .slices import generate_slice
-from .street import World, base_descriptors, detect, foliage_textures, make_world, observed_descriptors, session_cameras
+from .street import (
+    World,
+    base_descriptors,
+    detect,
+    foliage_textures,
+    make_world,
+    observed_descriptors,
+    session_cameras,
+    weather_change,
+)
 
 __all__ = [
     "CAR", "CLASSES", "DIM", "FACADE", "FOLIAGE", "GLOBAL_TYPE", "GROUND", "POLE", "PRESETS", "WORLD_VERSION",
-    "Appearance", "Preset", "Retrieval", "Season", "WorldConfig", "check", "session_starts", "world_config",
+    "Appearance", "Preset", "Retrieval", "Season", "Weather", "WorldConfig", "check", "session_starts", "world_config",
     "global_descriptors", "generate_slice", "World", "base_descriptors", "detect", "foliage_textures", "make_world",
-    "observed_descriptors", "session_cameras", "check_same_world", "main", "add_arguments", "run",
+    "observed_descriptors", "session_cameras", "weather_change", "check_same_world", "main", "add_arguments", "run",
 ]  # fmt: skip
 
 logger = logging.getLogger(__name__)
 
 
-def check_same_world(world_dir, preset, seed, config=None):
+def check_same_world(world_dir, preset, seed, config=None, overrides=None):
     """Stop when an existing world folder was generated with another version, seed or config
     than the one asked for: a rerun must not silently reuse a different world."""
     info_file = Path(world_dir) / "world.json"
     info = json.loads(info_file.read_text())
-    asked = dict(version=WORLD_VERSION, preset=preset, seed=seed, config=asdict(world_config(preset, config=config)))
+    asked = dict(
+        version=WORLD_VERSION, preset=preset, seed=seed, config=asdict(world_config(preset, overrides, config))
+    )
     asked = json.loads(json.dumps(asked))  # as world.json holds it: tuples become lists
     differ = [k for k in asked if asked[k] != info.get(k)]
     if differ:

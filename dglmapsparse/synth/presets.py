@@ -19,7 +19,10 @@ GLOBAL_TYPE = "place_season"  # the global features' type name in kapture
 # Session dates: the first session in 2010, each later one at least SESSION_GAP days after the one
 # before it and within SEASON_WINDOW days of its season's day of the year, at START_HOUR UTC
 FIRST_YEAR, SESSION_GAP, SEASON_WINDOW, START_HOUR = 2010, 14, 20, 10
-WORLD_VERSION = 3  # bumped whenever a preset's world changes (3: sessions dated in their seasons)
+# bumped whenever a preset's world changes (3: sessions dated in their seasons). Version 3's presets
+# hold the query side's knobs of issue 36 (Weather, view_change, facade_repeat, depth_noise) at their
+# neutral values, which draw nothing and change no byte; `dense` takes calibrated values in version 4.
+WORLD_VERSION = 3
 
 
 @dataclass(frozen=True)
@@ -82,6 +85,28 @@ class Retrieval:
     map_topk: int = 5  # map images per map image (for the mapping pipeline)
 
 
+@dataclass(frozen=True)
+class Weather:
+    """What each query session's weather and light do to every class (version 4): one value per
+    query session in each tuple, so that sessions differ in difficulty. The map sessions, all in
+    leafy seasons under similar skies, keep the appearance the map was built with.
+
+    ``change``: the norm of each point's descriptor change in that session (rain, snow, low sun:
+    the same for every observation of the point within the session, a new one in each session),
+    scaled per class by ``class_change`` (facades and poles change less than leaves and ground,
+    never not at all). ``repeatability``: a factor on every detection probability in that
+    session. ``saliency_change``: the share of a point's saliency drawn anew in each query
+    session (another light picks other corners), so that the map's counts predict less well what
+    a query detects. All zero / one: version 3's query side."""
+
+    change: Tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    class_change: Dict[str, float] = field(
+        default_factory=lambda: dict(facade=1.0, pole=1.0, foliage=1.0, ground=1.0, car=1.0)
+    )
+    repeatability: Tuple[float, ...] = (1.0, 1.0, 1.0, 1.0, 1.0, 1.0)
+    saliency_change: float = 0.0
+
+
 @dataclass
 class WorldConfig:
     street_length: float = 200.0  # m, per slice
@@ -102,11 +127,21 @@ class WorldConfig:
     resolution_depth: float = 6.0  # m: detection probability falls as resolution_depth / depth beyond it
     pixel_noise: float = 0.7
     map_position_noise: float = 0.03  # m, on triangulated map points
+    # m of map-point error per m of depth (version 4): the poses a real SfM map triangulates from are
+    # themselves off by a small angle, so a point's error grows with its distance
+    depth_noise: float = 0.0
     # structure (densities in points per m^2 or per m)
     facade_setback: Tuple[float, float] = (12.0, 20.0)
     building_width: Tuple[float, float] = (8.0, 30.0)
     building_height: Tuple[float, float] = (6.0, 16.0)
     facade_density: float = 1.0
+    # Repeated structure (version 4): this share of facade points belongs to motifs that repeat
+    # every facade_period m along the street (windows, fences), all copies of a motif point with
+    # near-duplicate descriptors (repeat_spread: norm of each copy's own part), so that matches
+    # can alias to a neighbouring window and outliers can agree on a shifted pose; 0: none
+    facade_repeat: float = 0.0
+    facade_period: float = 3.0
+    repeat_spread: float = 0.3
     pole_spacing: float = 15.0
     pole_offset: float = 6.0
     pole_height: float = 6.0
@@ -128,6 +163,12 @@ class WorldConfig:
         default_factory=lambda: dict(facade=0.6, pole=0.65, foliage=0.8, ground=2.0, car=0.8)
     )
     desc_noise: float = 0.25  # norm of the per-observation descriptor perturbation
+    # A descriptor also changes with the direction it is seen from (version 4): norm of that change
+    # and the angle (azimuth, degrees) over which it turns, so that two views of a point taken
+    # view_scale_deg apart match less well and views far apart barely (real descriptors are not
+    # viewpoint invariant); 0: the same from everywhere, as version 3.
+    view_change: float = 0.0
+    view_scale_deg: float = 10.0
     ground_spread: float = 0.15  # a ground point's own part around its prototype
     season_drift: float = 4.0  # norm of foliage's per-texture change: a new leaf texture (~75 degrees)
     # Repeatability varies from point to point (salient corners vs faint texture), the same in
@@ -143,6 +184,7 @@ class WorldConfig:
     seasons: Dict[str, Season] = field(default_factory=_seasons)
     appearance: Appearance = field(default_factory=Appearance)
     retrieval: Retrieval = field(default_factory=Retrieval)
+    weather: Weather = field(default_factory=Weather)
 
 
 @dataclass
@@ -219,6 +261,25 @@ def check(conf: WorldConfig, source) -> WorldConfig:
     for name, season in conf.seasons.items():
         if not 1 <= season.day <= 365:
             raise InputError(source, f"seasons.{name}.day: {season.day} is not a day of the year (1..365)")
+    w = conf.weather
+    for key in ("change", "repeatability"):
+        if len(getattr(w, key)) != len(conf.query_seasons):
+            raise InputError(source, f"weather.{key}: one value per query session ({len(conf.query_seasons)})")
+    if (
+        min(w.change) < 0
+        or min(w.repeatability) < 0
+        or not 0 <= w.saliency_change <= 1
+        or conf.depth_noise < 0
+        or conf.view_change < 0
+    ):
+        raise InputError(source, "weather.change, weather.repeatability, depth_noise and view_change must be >= 0, "
+                         "weather.saliency_change in [0, 1]")  # fmt: skip
+    if not 0 <= conf.facade_repeat <= 1 or conf.facade_period <= 0 or conf.repeat_spread < 0:
+        raise InputError(source, "facade_repeat must lie in [0, 1], facade_period be > 0, repeat_spread >= 0")
+    if conf.view_scale_deg <= 0:
+        raise InputError(source, "view_scale_deg must be > 0")
+    if set(w.class_change) != set(CLASSES) or min(w.class_change.values()) < 0:
+        raise InputError(source, f"weather.class_change: one value >= 0 per class ({', '.join(CLASSES)})")
     if conf.retrieval.pairs not in ("retrieval", "poses"):
         raise InputError(source, f"retrieval.pairs: {conf.retrieval.pairs!r}, expected 'retrieval' or 'poses'")
     look = conf.appearance

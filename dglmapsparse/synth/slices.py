@@ -11,7 +11,7 @@ import numpy as np
 from .. import pairs
 from .presets import CLASSES, DIM, GLOBAL_TYPE, WorldConfig, session_starts
 from .retrieval import _global_config, _pairs, _write_global_features
-from .street import _unit, detect, foliage_textures, make_world, observed_descriptors, session_cameras
+from .street import _unit, detect, foliage_textures, make_world, observed_descriptors, session_cameras, weather_change
 
 FRAME_INTERVAL_US = 100_000  # 10 frames a second, as a car at 20 m/s records every 2 m
 
@@ -39,12 +39,13 @@ def _write_session_images(folder, world, tree, conf, sessions, seed, textures, r
     for s in sessions:
         cam_rng = np.random.default_rng([seed, 1, s])
         start_us = int(starts[s].timestamp()) * 1_000_000
+        weather = weather_change(world, conf, seed, s)
         for f, (centre, R, cam) in enumerate(session_cameras(conf, cam_rng)):
             name = f"session_{s:02d}/cam{cam}/{f // 2:06d}.png"
             ts = start_us + (f // 2) * FRAME_INTERVAL_US  # the two cameras of a frame share its time
             rng = np.random.default_rng([seed, 2, s, f])
             ids, uv, depth = detect(world, tree, conf, centre, R, s, rng)
-            desc = observed_descriptors(world, ids, s, textures, conf, rng)
+            desc = observed_descriptors(world, ids, s, textures, conf, rng, weather, centre)
             n_extra = rng.poisson(conf.distractor_ratio * len(ids))
             extra_uv = rng.uniform([0, 0], [conf.width, conf.height], (n_extra, 2)).astype(np.float32)
             order = rng.permutation(len(ids) + n_extra)  # keypoint files are not sorted by kind
@@ -133,6 +134,7 @@ def generate_slice(out, conf: WorldConfig, seed: int):
     depth = depth_sum[in_map] / counts[in_map]
     baseline = np.maximum(x_max[in_map] - x_min[in_map], 0.5 * conf.frame_spacing)
     sigma = np.maximum(conf.map_position_noise, depth**2 * conf.pixel_noise / (conf.focal * baseline))
+    sigma = np.maximum(sigma, conf.depth_noise * depth)
     xyz_map = world.xyz[in_map] + rng.normal(0, 1, (len(in_map), 3)) * sigma[:, None]
     points3d = kapture.Points3d(np.c_[xyz_map, np.full((len(in_map), 3), 128.0)])
     reconstruction = dict(points3d=points3d, observations=observations)

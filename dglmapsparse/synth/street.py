@@ -1,13 +1,15 @@
 """The street itself and what a camera sees of it: the world's points (facades, poles, tree crowns
 and trunks, parked cars, ground) with their lifetimes, base descriptors and saliency, the
 sessions' camera paths, detection with occlusion by crowns, and per-observation descriptors
-(foliage's seasonal textures).
+(foliage's seasonal textures); and the query side's knobs of issue 36: each query session's
+weather (descriptor change, repeatability, saliency), view-dependent descriptors and repeated
+facade motifs (all neutral by default: they draw nothing then).
 
 May import: synth.presets.
 """
 
 from dataclasses import dataclass
-from typing import Tuple
+from typing import Optional, Tuple
 
 import numpy as np
 
@@ -27,6 +29,11 @@ class World:
     own_crown: np.ndarray  # (N,) crown index of foliage points, -1 otherwise
     seasons: Tuple[str, ...]
     saliency: np.ndarray  # (N,) per-point repeatability, relative to its class's mean
+    # (N, n query sessions) the saliency in each query session (Weather.saliency_change), None: saliency
+    query_saliency: Optional[np.ndarray] = None
+    # (N, 4) rows of VIEW_WORDS that turn each point's descriptor with the viewing direction (view_change)
+    view_words: Optional[np.ndarray] = None
+    motif: Optional[np.ndarray] = None  # (N,) motif point of each repeated facade point, -1: none (facade_repeat)
 
 
 def _unit(x):
@@ -127,11 +134,54 @@ def make_world(conf: WorldConfig, rng) -> World:
     base[is_ground] = _unit(
         prototypes[rng.integers(0, conf.ground_prototypes, is_ground.sum())] + conf.ground_spread * own
     )
-    saliency = np.empty(len(xyz))
-    for c, name in enumerate(CLASSES):  # relative to the class's mean: 1 = a typical point
-        a, b = conf.saliency[name]
+    saliency, query_saliency = _saliency(cls, conf.saliency, rng), None
+    mix = conf.weather.saliency_change
+    if mix > 0:  # drawn after everything else, so that a world without it is as before
+        redrawn = np.stack([_saliency(cls, conf.saliency, rng) for _ in conf.query_seasons], axis=1)
+        query_saliency = (1 - mix) * saliency[:, None] + mix * redrawn
+    view_words = rng.integers(0, N_VIEW_WORDS, (len(xyz), 4)) if conf.view_change > 0 else None
+    motif = motif_points(xyz, cls, conf, rng) if conf.facade_repeat > 0 else None
+    if motif is not None:
+        base = repeated_facades(base, motif, conf, rng)
+    crowns = np.array(crowns).reshape(-1, 4)
+    return World(xyz, cls, alive, base, crowns, own_crown, seasons, saliency, query_saliency, view_words, motif)
+
+
+REPEAT_CELL = 0.3  # m: facade points this close to the same place of their period share a motif point
+
+
+def motif_points(xyz, cls, conf: WorldConfig, rng):
+    """(N,) motif point of each facade point that repeats (-1: none, and every other class): the
+    facade's side, its height and its place within the period, each to REPEAT_CELL, so that the
+    copies lie facade_period apart along the street."""
+    facade = np.flatnonzero(cls == FACADE)
+    joins = facade[rng.random(len(facade)) < conf.facade_repeat]
+    slots = int(np.ceil(conf.facade_period / REPEAT_CELL))
+    u = np.minimum((np.mod(xyz[joins, 0], conf.facade_period) / REPEAT_CELL).astype(np.int64), slots - 1)
+    key = ((xyz[joins, 1] > 0) * 1000 + (xyz[joins, 2] / REPEAT_CELL).astype(np.int64)) * slots + u
+    motif = np.full(len(xyz), -1)
+    motif[joins] = np.unique(key, return_inverse=True)[1]
+    return motif
+
+
+def repeated_facades(base, motif, conf: WorldConfig, rng):
+    """Base descriptors where every copy of a motif point is its motif's descriptor plus a small
+    own part (``repeat_spread``): windows that look alike along the facade."""
+    copies = np.flatnonzero(motif >= 0)
+    shared = base_descriptors(np.full(motif.max() + 1, FACADE), conf.appearance, rng)
+    own = _unit(rng.normal(size=(len(copies), DIM)))
+    base = base.copy()
+    base[copies] = _unit(shared[motif[copies]] + conf.repeat_spread * own)
+    return base
+
+
+def _saliency(cls, beta, rng):
+    """A per-point repeatability, relative to its class's mean (1 = a typical point)."""
+    saliency = np.empty(len(cls))
+    for c, name in enumerate(CLASSES):
+        a, b = beta[name]
         saliency[cls == c] = rng.beta(a, b, (cls == c).sum()) * (a + b) / a
-    return World(xyz, cls, alive, base, np.array(crowns).reshape(-1, 4), own_crown, seasons, saliency)
+    return saliency
 
 
 # ---------------------------------------------------------------------------------------------
@@ -194,7 +244,11 @@ def detect(world, tree, conf: WorldConfig, centre, R, session, rng):
     cls = world.cls[idx]
     rng_dist = np.linalg.norm(pc, axis=1)
     rate = np.array([conf.detect[c] for c in CLASSES])[cls]
-    p = np.minimum(1.0, rate * world.saliency[idx])
+    k = session - len(conf.map_seasons)  # the query session's index in Weather's tuples (< 0: a map session)
+    saliency = world.saliency[idx] if k < 0 or world.query_saliency is None else world.query_saliency[idx, k]
+    if k >= 0:
+        rate = rate * conf.weather.repeatability[k]
+    p = np.minimum(1.0, rate * saliency)
     # Resolution: beyond resolution_depth a texture's detail shrinks below the detector's finest
     # scale, so fewer of its keypoints are found. The footprint of a frame grows with depth too,
     # so the two cancel and how often a point is observed no longer grows with its distance.
@@ -206,14 +260,51 @@ def detect(world, tree, conf: WorldConfig, centre, R, session, rng):
     return idx[keep], uv.astype(np.float32), rng_dist[keep]
 
 
-def observed_descriptors(world, ids, session, textures, conf: WorldConfig, rng):
-    """Per-observation descriptors: the point's own, its season's for foliage, plus noise."""
+N_VIEW_WORDS = 8192
+# directions a descriptor turns in as the view changes: each point combines four of them, so that
+# no two points turn alike (a table, not an (N, DIM) array per point)
+VIEW_WORDS = np.random.default_rng([DIM, N_VIEW_WORDS]).normal(size=(N_VIEW_WORDS, DIM)).astype(np.float32)
+VIEW_WORDS /= np.linalg.norm(VIEW_WORDS, axis=1, keepdims=True)
+GOLDEN = (1 + 5**0.5) / 2  # the second turn's rate: incommensurate, so that no two directions look alike
+
+
+def view_change(world, ids, centre, conf: WorldConfig):
+    """(n, DIM): how the descriptors of points ``ids`` change seen from ``centre``: a smooth turn
+    with the azimuth of the viewing ray, of norm about ``view_change``."""
+    ray = centre[None, :2] - world.xyz[ids, :2]
+    phi = (np.arctan2(ray[:, 1], ray[:, 0]) / np.deg2rad(conf.view_scale_deg))[:, None]
+    w = VIEW_WORDS[world.view_words[ids]]  # (n, 4, DIM)
+    turn = (
+        w[:, 0] * np.cos(phi) + w[:, 1] * np.sin(phi) + w[:, 2] * np.cos(GOLDEN * phi) + w[:, 3] * np.sin(GOLDEN * phi)
+    )
+    return (conf.view_change / np.sqrt(2)) * turn
+
+
+def observed_descriptors(world, ids, session, textures, conf: WorldConfig, rng, weather=None, centre=None):
+    """Per-observation descriptors: the point's own, its season's for foliage, turned by the
+    viewing direction from ``centre`` (``view_change``), changed by the session's weather
+    (``weather_change``), plus noise."""
     d = world.base[ids].copy()
     leaf = world.cls[ids] == FOLIAGE
     if leaf.any():
         row, by_texture = textures
         d[leaf] = by_texture[conf.seasons[world.seasons[session]].texture][row[ids[leaf]]]
+    if world.view_words is not None and centre is not None:
+        d = _unit(d + view_change(world, ids, centre, conf))
+    if weather is not None:
+        d = _unit(d + weather[ids])
     return _unit(d + conf.desc_noise / np.sqrt(DIM) * rng.normal(size=d.shape))
+
+
+def weather_change(world, conf: WorldConfig, seed, session):
+    """(N, DIM) float32: every point's descriptor change in this query session (``Weather``), the
+    same for all its observations in the session; None for a map session or a calm one."""
+    k = session - len(conf.map_seasons)
+    if k < 0 or conf.weather.change[k] == 0:
+        return None
+    scale = conf.weather.change[k] * np.array([conf.weather.class_change[c] for c in CLASSES])[world.cls]
+    direction = np.random.default_rng([seed, 29, session]).standard_normal((len(world.cls), DIM), dtype=np.float32)
+    return direction * (scale / np.sqrt(DIM)).astype(np.float32)[:, None]
 
 
 def foliage_textures(world, conf: WorldConfig, seed):

@@ -1,0 +1,213 @@
+"""Calibrate a synthetic world on the paper's non-learned rows: Random, ILP(map), ILP(query).
+
+    python experiments/calibrate.py --seeds 900,901 [--preset dense] [--world-config FILE]
+                                    [--street-length M] [--selection-seeds 0,1,2]
+                                    [--random-fractions ...] [--ilp-fractions ...]
+                                    [--ilp-max-nodes 1000] [--slices slice1] [--json FILE] [--runs DIR]
+
+For each world seed it writes the world (``synth``, the preset with ``--world-config`` and, for a
+quicker search, a shorter street: fewer images per slice at the same density per image), and on
+every test slice (all but the first, as the study splits them) localizes the test queries
+(camera 1) on the full map, builds the graph with them, and evaluates the full map, Random
+(``--selection-seeds``), ILP(map) and ILP(query) at point budgets given as fractions of the
+slice's map points (so that a shorter street gets the same sizes per image). The ILPs run with
+the study's deterministic node limit: no cell depends on the machine's speed. No GNN is trained,
+scored or evaluated here, nor are the training queries localized: the labels are not needed.
+
+It prints the 36 cells (4 Table-1 sizes, the paper's fractions of the full map, x 3 thresholds x
+3 rows) beside the paper's (``data/paper/table1.json``), their mean absolute error and worst
+cell, whether ILP(query) > ILP(map) > Random in every (size, threshold) cell, the two ratios at
+the smallest size, (0.25 m, 2°), against the paper's, and the world's map-side statistics
+(keypoints per map image, observations per point, the descriptor probe). ``--json FILE`` also
+writes them. Every finished stage is reused (``runs/calibrate-...``).
+
+May import: dglmapsparse, baselines, probe_world, run_experiment, seed_sweep, table1.
+"""
+
+import argparse
+import json
+import sys
+from dataclasses import asdict
+from pathlib import Path
+
+import baselines
+import numpy as np
+import seed_sweep
+import table1
+from baselines import stage
+from run_experiment import ROOT, int_list
+
+from dglmapsparse import evaluate, graph, kcover, localize, synth
+from dglmapsparse.io_utils import InputError, atomic_dir, to_json
+
+ROWS = ("random", "ilp-map", "ilp-query")
+KEYS = tuple(evaluate.THRESHOLDS)
+# budgets as fractions of a slice's map points: Random's #kpts follow its points, the ILPs keep
+# points seen more often, so their fractions reach lower; together they bracket the four sizes
+RANDOM_FRACTIONS = (0.006, 0.012, 0.02, 0.035, 0.06, 0.09)
+ILP_FRACTIONS = (0.002, 0.004, 0.008, 0.015, 0.03, 0.05, 0.08)
+
+
+def test_slices(world):
+    """All but the first slice (the study's validation slice), or the slices written with ``only``."""
+    info = json.loads((world / "world.json").read_text())
+    slices = sorted(info["slices"])
+    if len(slices) < synth.PRESETS[info["preset"]].n_slices:
+        return slices
+    val = baselines.validation_slice(slices)
+    return [s for s in slices if s != val]
+
+
+def budgets(n_points, fractions):
+    return sorted({max(1, int(round(f * n_points))) for f in fractions})
+
+
+def write_world(world, preset, seed, overrides, config, only=None):
+    """The world (``synth.main``), or only the slices ``only`` of it, each as ``synth.main`` writes
+    it (slice k from seed × 1000 + k), with a world.json of those slices."""
+    if not only:
+        return synth.main(preset, seed, world, overrides=overrides, config=config)
+    conf = synth.world_config(preset, overrides, config)
+    with atomic_dir(world) as tmp:
+        slices = {
+            name: synth.generate_slice(tmp / name, conf, seed * 1000 + int(name[len("slice") :])) for name in only
+        }
+        info = dict(version=synth.WORLD_VERSION, preset=preset, seed=seed, config=asdict(conf), slices=slices)
+        (tmp / "world.json").write_text(to_json(info, indent=1) + "\n")
+
+
+def run_world(out, preset, seed, overrides, config, selection_seeds, conf, random_fractions, ilp_fractions,
+              only=None):  # fmt: skip
+    """Write one world (or its slices ``only``) and evaluate the three baselines on its test
+    slices; returns the records and world.json."""
+    world = out / "world"
+    stage(f"synth {preset} {seed}", world, lambda: write_world(world, preset, seed, overrides, config, only), {})
+    synth.check_same_world(world, preset, seed, config, overrides)
+    info = json.loads((world / "world.json").read_text())
+    timings = {}
+    for name in [s for s in test_slices(world) if not only or s in only]:
+        sl, loc, gdir = world / name, out / "localized" / name / "test", out / "graphs" / name
+        pairs = sl / "pairs_query_map.txt"
+        stage(f"localize {name} test queries", loc,
+              lambda: localize.main(sl / "map", sl / "query", pairs, loc, sensors=["cam1"]), timings)  # fmt: skip
+        stage(f"graph {name}", gdir, lambda: graph.main(sl / "map", gdir, {"test": loc}, splits=["cam1=test"]),
+              timings)  # fmt: skip
+        n = info["slices"][name]["n_map_points"]
+        baselines.evaluate_slice(out, sl, name, gdir, ["random"], budgets(n, random_fractions), selection_seeds,
+                                 conf, timings)  # fmt: skip
+        baselines.evaluate_slice(out, sl, name, gdir, ["ilp-map", "ilp-query"], budgets(n, ilp_fractions),
+                                 selection_seeds, conf, timings)  # fmt: skip
+    return baselines.collect(out), info
+
+
+def cells(records, paper=None):
+    """{row: (4 sizes, 3 thresholds) recall} at the paper's four sizes (its fractions of the full
+    map), each curve interpolated at equal #kpts and averaged over slices and seeds."""
+    at = table1.sizes(records, paper)
+    sparse = [r for r in records if r["method"] in ROWS and r["recall"]]
+    by_key = {key: evaluate.interpolate_recall(sparse, at, key) for key in KEYS}
+    return at, {row: np.array([by_key[key][row] for key in KEYS]).T for row in ROWS}
+
+
+def paper_cells(paper):
+    return {row: np.array([paper["rows"][row][key] for key in KEYS]).T for row in ROWS}
+
+
+def compare(measured, paper):
+    """The calibration's figures: MAE and worst cell over the 36, the orderings, the two ratios."""
+    want = paper_cells(paper)
+    err = np.stack([measured[r] - want[r] for r in ROWS])  # (rows, sizes, thresholds)
+    worst = np.unravel_index(np.nanargmax(np.abs(err)), err.shape)
+    order = (measured["ilp-query"] > measured["ilp-map"]) & (measured["ilp-map"] > measured["random"])
+    ratio = {
+        f"{top}/{bottom}": (measured[top][0, 0] / measured[bottom][0, 0], want[top][0, 0] / want[bottom][0, 0])
+        for top, bottom in (("ilp-map", "random"), ("ilp-query", "ilp-map"))
+    }
+    return dict(
+        mae=float(np.mean(np.abs(err))),
+        worst=float(np.abs(err)[worst]),
+        worst_cell=(ROWS[worst[0]], int(worst[1]), KEYS[worst[2]]),
+        ordering=int(order.sum()),
+        ratios={k: (float(m), float(p), float(m / p - 1)) for k, (m, p) in ratio.items()},
+        done=bool(np.mean(np.abs(err)) <= 0.05 and np.abs(err).max() <= 0.12 and order.all()
+                  and all(abs(m / p - 1) <= 0.25 for m, p in ratio.values())),  # fmt: skip
+    )
+
+
+def table(at, measured, paper):
+    want = paper_cells(paper)
+    lines = ["| row | #kpts | " + " | ".join(f"{k}: ours / paper" for k in KEYS) + " |", "|---" * 5 + "|"]
+    for row in ROWS:
+        for i, size in enumerate(at):
+            vals = [f"{measured[row][i, j]:.3f} / {want[row][i, j]:.2f}" for j in range(len(KEYS))]
+            lines.append(f"| {row} | {int(size):,} | " + " | ".join(vals) + " |")
+    return lines
+
+
+def summary_lines(fig):
+    lines = [f"mean absolute error over the 36 cells: {fig['mae']:.3f} (goal <= 0.05)",
+             f"worst cell: {fig['worst']:.3f} at {fig['worst_cell']} (goal <= 0.12)",
+             f"ILP(query) > ILP(map) > Random in {fig['ordering']}/12 (size, threshold) cells"]  # fmt: skip
+    for k, (m, p, rel) in fig["ratios"].items():
+        lines.append(
+            f"{k} at the smallest size, (0.25 m, 2°): {m:.2f} (the paper: {p:.2f}; {rel:+.0%}, goal within 25 %)"
+        )
+    return lines + [f"all goals met: {'yes' if fig['done'] else 'no'}"]
+
+
+def main(seeds, preset="dense", config=None, street_length=None, selection_seeds=(0, 1, 2), runs=ROOT / "runs",
+         random_fractions=RANDOM_FRACTIONS, ilp_fractions=ILP_FRACTIONS, max_nodes=kcover.MAX_NODES, json_out=None,
+         only=None):  # fmt: skip
+    paper = table1.read_paper()
+    overrides = {"street_length": street_length} if street_length else None
+    conf = kcover.KCoverConfig(solver="cbc", max_nodes=max_nodes)
+    report = {"preset": preset, "config": config, "street_length": street_length, "seeds": {}}
+    all_records = []
+    for seed in seeds:
+        tag = "".join([f"-{Path(config).stem}" if config else "", f"-{street_length:g}m" if street_length else "",
+                       f"-{'-'.join(only)}" if only else ""])  # fmt: skip
+        out = (Path(runs) / f"calibrate-{preset}-{seed}{tag}").absolute()
+        out.mkdir(parents=True, exist_ok=True)
+        records, info = run_world(out, preset, seed, overrides, config, selection_seeds, conf, random_fractions,
+                                  ilp_fractions, only)  # fmt: skip
+        at, measured = cells(records, paper)
+        fig = compare(measured, paper)
+        world = seed_sweep.world_row(seed, out / "world", info)
+        print("\n".join([f"\n## world seed {seed}"] + table(at, measured, paper) + summary_lines(fig)))
+        print("\n".join(seed_sweep.world_table([world])), flush=True)
+        report["seeds"][seed] = dict(at=at, cells=measured, figures=fig, world=world)
+        all_records += [dict(r, slice=f"{seed}/{r['slice']}") for r in records]
+    if len(seeds) > 1:
+        at, measured = cells(all_records, paper)
+        fig = compare(measured, paper)
+        print("\n".join([f"\n## seeds {','.join(map(str, seeds))} together"] + table(at, measured, paper)
+                        + summary_lines(fig)))  # fmt: skip
+        report["together"] = dict(at=at, cells=measured, figures=fig)
+    if json_out:
+        Path(json_out).write_text(to_json(report, indent=1) + "\n")
+    return report
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--seeds", type=int_list, required=True, help="world seeds")
+    parser.add_argument("--preset", default="dense", choices=sorted(synth.PRESETS))
+    parser.add_argument("--world-config", help="JSON overrides of the world (see dglmapsparse synth --config)")
+    parser.add_argument("--street-length", type=float, help="m per slice: a smaller world of the same density")
+    parser.add_argument("--selection-seeds", type=int_list, default=[0, 1, 2], help="Random's seeds")
+    parser.add_argument("--random-fractions", type=lambda s: [float(v) for v in s.split(",")], default=RANDOM_FRACTIONS)
+    parser.add_argument("--ilp-fractions", type=lambda s: [float(v) for v in s.split(",")], default=ILP_FRACTIONS)
+    parser.add_argument("--ilp-max-nodes", type=int, default=kcover.MAX_NODES, help="nodes per ILP solve")
+    parser.add_argument("--runs", type=Path, default=ROOT / "runs", help="folder of the run folders")
+    parser.add_argument("--json", help="also write the cells and figures to this file")
+    parser.add_argument(
+        "--slices",
+        help="write and evaluate only these slices (comma-separated, e.g. slice1): a first look while searching",
+    )
+    args = parser.parse_args()
+    try:
+        main(args.seeds, args.preset, args.world_config, args.street_length, args.selection_seeds, args.runs,
+             args.random_fractions, args.ilp_fractions, args.ilp_max_nodes, args.json,
+             args.slices.split(",") if args.slices else None)  # fmt: skip
+    except InputError as e:
+        sys.exit(f"calibrate: error: {e}")

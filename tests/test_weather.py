@@ -1,0 +1,204 @@
+"""World version 4's query side (``synth.Weather``) and depth-dependent map error: each knob does
+what it says, a world without them is version 3's, and ``calibrate.py`` builds its table."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from conftest import ROOT, run_cli
+from scipy.spatial import cKDTree
+
+from dglmapsparse import synth
+
+sys.path.insert(0, str(ROOT / "experiments"))
+
+N_MAP = 6  # map sessions of every preset: query session k is session N_MAP + k
+
+
+def world(overrides, seed=5):
+    conf = synth.world_config("tiny", overrides)
+    return conf, synth.make_world(conf, np.random.default_rng([seed, 0]))
+
+
+def query_cosines(conf, w, session, seed=5):
+    """Cosine of every point's observation in ``session`` with its observation in map session 0."""
+    ids = np.arange(len(w.xyz))
+    textures = synth.foliage_textures(w, conf, seed)
+    look = [synth.observed_descriptors(w, ids, s, textures, conf, np.random.default_rng([s]),
+                                       synth.weather_change(w, conf, seed, s)) for s in (0, session)]  # fmt: skip
+    return (look[0] * look[1]).sum(1)
+
+
+def test_weather_changes_every_class_by_session_and_class():
+    change = [0.0, 0.5, 1.5, 0.0, 0.0, 0.0]
+    conf, w = world({"weather": {"change": change, "class_change": {"facade": 0.5, "ground": 1.0}}})
+    calm, mild, harsh = (query_cosines(conf, w, N_MAP + k) for k in (0, 1, 2))
+    facade, ground = w.cls == synth.FACADE, w.cls == synth.GROUND
+    # a calm query session looks as version 3's: descriptor noise only
+    assert calm[facade].mean() > 0.9 and synth.weather_change(w, conf, 5, N_MAP) is None
+    # every class changes, more in a harsher session, facades less than the ground
+    for cls in (facade, ground, w.cls == synth.POLE):
+        assert calm[cls].mean() > mild[cls].mean() > harsh[cls].mean()
+    assert mild[facade].mean() > mild[ground].mean() and harsh[facade].mean() < 0.9
+    # the change is the point's, for the whole session: two observations in it agree closely
+    textures = synth.foliage_textures(w, conf, 5)
+    again = [synth.observed_descriptors(w, np.arange(len(w.xyz)), N_MAP + 2, textures, conf, np.random.default_rng([r]),
+                                        synth.weather_change(w, conf, 5, N_MAP + 2)) for r in (1, 2)]  # fmt: skip
+    assert (again[0] * again[1]).sum(1)[facade].mean() > 0.9
+    assert synth.weather_change(w, conf, 5, 0) is None  # map sessions keep the map's appearance
+
+
+def test_descriptors_turn_with_the_viewing_direction():
+    """Two views of a point match less well the further apart they are taken; without
+    view_change the viewpoint does not matter (version 3)."""
+    conf, w = world({"view_change": 1.0, "view_scale_deg": 15.0})
+    ids = np.flatnonzero(w.cls == synth.FACADE)
+    textures = synth.foliage_textures(w, conf, 5)
+    x = w.xyz[ids, 0].mean()
+
+    def seen(conf, w, dx, r):
+        return synth.observed_descriptors(w, ids, 0, textures, conf, np.random.default_rng(r), None,
+                                          np.array([x + dx, 0.0, 1.6]))  # fmt: skip
+
+    cos = [(seen(conf, w, 0, 1) * seen(conf, w, dx, 2)).sum(1).mean() for dx in (0, 2, 4, 8)]
+    assert cos[0] > 0.9 and cos[0] > cos[1] > cos[2] > cos[3] and cos[3] < 0.5, cos
+    still, w0 = world({})
+    assert w0.view_words is None
+    same = [(seen(still, w0, 0, 1) * seen(still, w0, dx, 2)).sum(1).mean() for dx in (0, 8)]
+    assert abs(same[0] - same[1]) < 0.01, same
+
+
+def test_repeated_facades_alias_one_period_apart():
+    """Copies of a motif point lie whole periods apart along the street, at one height and side,
+    and look nearly alike; facade points outside motifs, and other classes, keep their own looks."""
+    from dglmapsparse.synth import street
+
+    dense = {"facade_density": 20.0, "street_length": 30.0}
+    conf, w = world({**dense, "facade_repeat": 0.5, "facade_period": 3.0})
+    motif = w.motif
+    assert (motif[w.cls != synth.FACADE] == -1).all() and 0.4 < (motif[w.cls == synth.FACADE] >= 0).mean() < 0.6
+    ids, groups = np.unique(motif[motif >= 0], return_counts=True)
+    copies = np.flatnonzero(motif == ids[np.argmax(groups)])
+    assert len(copies) >= 3 and np.ptp(w.xyz[copies, 0]) > 3.0  # in more than one period
+    phase = np.mod(w.xyz[copies, 0], 3.0)
+    assert np.ptp(phase) < street.REPEAT_CELL + 1e-9 and np.ptp(w.xyz[copies, 2]) < street.REPEAT_CELL + 1e-9
+    facade = np.flatnonzero(w.cls == synth.FACADE)
+    unrelated = (w.base[facade[:500]] * w.base[facade[500:1000]]).sum(1).mean()
+    alike = [w.base[c[0]] @ w.base[c[1]] for c in (np.flatnonzero(motif == m) for m in ids[groups >= 2][:200])]
+    assert unrelated < 0.5 and np.mean(alike) > 0.85, (unrelated, np.mean(alike))
+    assert world(dense)[1].motif is None
+
+
+def detections(conf, w, session, frames=6):
+    tree, rng, total = cKDTree(w.xyz), np.random.default_rng(1), 0
+    for centre, R, _ in synth.session_cameras(conf, np.random.default_rng(2))[:frames]:
+        total += len(synth.detect(w, tree, conf, centre, R, session, rng)[0])
+    return total
+
+
+def test_repeatability_scales_query_detections_only():
+    base_conf, base = world({})
+    conf, w = world({"weather": {"repeatability": [1.0, 0.5, 1.0, 1.0, 1.0, 1.0]}})
+    # summer map session 0 and query session 1 (autumn) of each; session 7 at half the rate
+    assert detections(conf, w, 0) == detections(base_conf, base, 0)
+    assert detections(conf, w, N_MAP) == detections(base_conf, base, N_MAP)
+    ratio = detections(conf, w, N_MAP + 1) / detections(base_conf, base, N_MAP + 1)
+    assert 0.4 < ratio < 0.65, ratio
+
+
+def test_saliency_change_decorrelates_the_query_sessions_saliency():
+    assert world({})[1].query_saliency is None
+    _, w = world({"weather": {"saliency_change": 0.5}})
+    assert w.query_saliency.shape == (len(w.xyz), 6)
+    stable = w.cls == synth.FACADE
+    corr = [np.corrcoef(w.saliency[stable], w.query_saliency[stable, k])[0, 1] for k in range(6)]
+    between = np.corrcoef(w.query_saliency[stable, 0], w.query_saliency[stable, 1])[0, 1]
+    # half the saliency drawn anew: correlation 1/sqrt(2) with the map's, 1/2 between two sessions
+    assert all(0.6 < c < 0.8 for c in corr) and between < 0.6, (corr, between)
+    for c in range(len(synth.CLASSES)):  # still relative to the class's mean
+        assert w.query_saliency[w.cls == c].mean() == pytest.approx(1.0, abs=0.1)
+    # the world itself is version 3's: the extra draws come after everything else
+    _, base = world({})
+    assert np.array_equal(base.base, w.base) and np.array_equal(base.saliency, w.saliency)
+
+
+def test_depth_noise_grows_the_map_error_with_depth(tmp_path):
+    errors = {}
+    for noise in (0.0, 0.02):
+        out = tmp_path / f"d{noise}"
+        synth.generate_slice(out, synth.world_config("tiny", {"depth_noise": noise}), 3)
+        truth = np.load(out / "truth" / "world.npz")
+        xyz = np.loadtxt(out / "map" / "reconstruction" / "points3d.txt", delimiter=",", comments="#")[:, :3]
+        err = np.linalg.norm(xyz - truth["xyz"][truth["map_point_world_id"]], axis=1)
+        depth = np.abs(truth["xyz"][truth["map_point_world_id"], 1])  # distance from the street's axis
+        errors[noise] = (err[depth < 6].mean(), err[depth > 10].mean())
+    near, far = errors[0.02]
+    assert far > 2 * near and far > 3 * errors[0.0][1], errors  # 2 cm per m: ~0.3 m at 15 m
+
+
+@pytest.mark.parametrize(
+    "values, message",
+    [
+        ({"weather": {"change": [1.0, 1.0]}}, "weather.change: one value per query session (6)"),
+        ({"weather": {"repeatability": [-1, 1, 1, 1, 1, 1]}}, "must be >= 0"),
+        ({"weather": {"saliency_change": 1.5}}, "saliency_change in [0, 1]"),
+        ({"weather": {"class_change": {"tree": 1.0}}}, "weather.class_change.tree: unknown key"),
+        ({"view_scale_deg": 0}, "view_scale_deg must be > 0"),
+    ],
+)
+def test_bad_weather_is_one_line(tmp_path, values, message):
+    config = tmp_path / "bad.json"
+    config.write_text(json.dumps(values))
+    result = run_cli("synth", "--preset", "tiny", "--config", config, "--out", tmp_path / "w")
+    assert result.returncode == 2 and result.stderr.count("\n") == 1 and message in result.stderr, result.stderr
+    assert not (tmp_path / "w").exists()
+
+
+def test_calibrate_table_compares_the_36_cells():
+    """calibrate.py's figures from records whose recall is known: the paper's own numbers give an
+    error of zero and its ratios; a world one tenth too high everywhere is off by 0.1 in the worst cell."""
+    import calibrate
+    import table1
+
+    paper = table1.read_paper()
+    full = 2_800_000
+    records = [dict(method="full", slice="s", seed=None, n_kpts=full, recall={}, n_queries=10)]
+    for row in calibrate.ROWS:
+        for i, size in enumerate([10_000] + paper["sizes_kpts"] + [400_000]):
+            j = min(max(i - 1, 0), 3)
+            rec = {k: paper["rows"][row][k][j] for k in calibrate.KEYS}
+            records.append(dict(method=row, slice="s", seed=0, n_kpts=size, recall=rec, n_queries=10))
+    at, cells = calibrate.cells(records, paper)
+    assert list(at) == paper["sizes_kpts"]
+    fig = calibrate.compare(cells, paper)
+    assert fig["mae"] == pytest.approx(0) and fig["ordering"] == 12 and fig["done"]
+    assert fig["ratios"]["ilp-map/random"][0] == pytest.approx(0.15 / 0.07)
+    higher = {row: v + 0.1 for row, v in cells.items()}
+    fig = calibrate.compare(higher, paper)
+    assert fig["worst"] == pytest.approx(0.1) and fig["mae"] == pytest.approx(0.1) and not fig["done"]
+    lines = calibrate.table(at, cells, paper)
+    assert len(lines) == 2 + 12 and "| random | 30,000 | 0.070 / 0.07 |" in lines[2]
+
+
+def calibrate_cli(args):
+    script = ROOT / "experiments" / "calibrate.py"
+    return subprocess.run([sys.executable, str(script), *args], capture_output=True, text=True)
+
+
+def test_calibrate_runs_the_three_baselines_on_a_world(tmp_path):
+    """calibrate.py end to end on tiny (one slice, no GNN, no training queries): the 36 cells, the
+    figures and the world's statistics, as text and as JSON; a rerun reuses every stage."""
+    args = ["--seeds", "4", "--preset", "tiny", "--selection-seeds", "0", "--random-fractions", "0.004,0.6",
+            "--ilp-fractions", "0.002,0.6", "--runs", str(tmp_path), "--json", str(tmp_path / "cal.json")]  # fmt: skip
+    result = calibrate_cli(args)
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert "mean absolute error over the 36 cells" in result.stdout and "| ilp-query |" in result.stdout
+    report = json.loads((tmp_path / "cal.json").read_text())
+    seed = report["seeds"]["4"]
+    assert np.array(seed["cells"]["random"]).shape == (4, 3) and seed["world"]["map_kpts_per_image"] > 0
+    assert not (tmp_path / "calibrate-tiny-4" / "localized" / "slice0" / "train").exists()  # test queries only
+    assert not list((tmp_path / "calibrate-tiny-4").glob("**/labels_*.npz"))
+    again = calibrate_cli(args)
+    assert again.returncode == 0 and "[synth tiny 4] reusing" in again.stdout and "] ..." not in again.stdout
