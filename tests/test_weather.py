@@ -202,3 +202,10 @@ def test_calibrate_runs_the_three_baselines_on_a_world(tmp_path):
     assert not list((tmp_path / "calibrate-tiny-4").glob("**/labels_*.npz"))
     again = calibrate_cli(args)
     assert again.returncode == 0 and "[synth tiny 4] reusing" in again.stdout and "] ..." not in again.stdout
+
+
+@pytest.mark.parametrize("config", sorted((ROOT / "experiments" / "calibration").glob("*.json")), ids=lambda p: p.stem)
+def test_the_calibration_configs_are_worlds(config):
+    """Every config the search tried (docs/synthetic-world.md) still makes a dense world."""
+    conf = synth.world_config("dense", {"street_length": 35.0}, config)
+    assert len(conf.weather.change) == len(conf.query_seasons)
