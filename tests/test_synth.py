@@ -358,10 +358,10 @@ FROZEN = {
     # neutral values, which change no byte of any world (FROZEN_TINY_FILES unchanged, and
     # tests/test_weather.py); hence new digests of the same worlds, at the same version
     "version": 3,
-    "small": "780690013a32b0106cbf2440d6b2fc650a3c118a4da77a7c67226c48bc7b9631",
-    "tiny": "d4458a01c59f2683573b820b2fc322bb3d58abd5d62d60678b54a89c8452d1ad",
-    "paper": "cc62397dfacc45be853e855df3c41eac479f88d0e3842f521ddcc3d62c739aab",
-    "dense": "10a685505e53880b5949b43a1d1e1e314bf47bb37a73329e0e1dcb34b960d6fe",  # world fixed 2026-12-18
+    "small": "1da291ae7a272b28290b915338b5d1fa8637dd5e0817162b2264d38ae2d42838",
+    "tiny": "fcd3b63449d94eb5adc1046b39fa3b9bc17ec1f888aad4b1aaafad54cd8e121c",
+    "paper": "71bb76a761787e793ab55fae312b894199500f79d8ea0e7decb0e91859af4498",
+    "dense": "123fa26c0843596b487466dd99803ea543b525a47e703f8b7ef131331a5cc57d",  # world fixed 2026-12-18
 }
 FROZEN_SLICES = {"small": 3, "tiny": 1, "paper": 1, "dense": 4}
 

@@ -138,6 +138,14 @@ def test_depth_noise_grows_the_map_error_with_depth(tmp_path):
     assert far > 2 * near and far > 3 * errors[0.0][1], errors  # 2 cm per m: ~0.3 m at 15 m
 
 
+def test_any_number_of_query_sessions_is_calm_by_default():
+    """The neutral weather is empty tuples, so a world with fewer query sessions needs none."""
+    conf = synth.world_config("tiny", {"query_seasons": ["autumn"], "map_seasons": ["summer", "summer"]})
+    assert conf.weather.change == () and conf.weather.repeatability == ()
+    w = synth.make_world(conf, np.random.default_rng([5, 0]))
+    assert synth.weather_change(w, conf, 5, 2) is None and detections(conf, w, 2) > 0
+
+
 @pytest.mark.parametrize(
     "values, message",
     [
@@ -204,7 +212,7 @@ def test_calibrate_runs_the_three_baselines_on_a_world(tmp_path):
     assert again.returncode == 0 and "[synth tiny 4] reusing" in again.stdout and "] ..." not in again.stdout
 
 
-@pytest.mark.parametrize("config", sorted((ROOT / "experiments" / "calibration").glob("*.json")), ids=lambda p: p.stem)
+@pytest.mark.parametrize("config", sorted((ROOT / "data" / "calibration").glob("*.json")), ids=lambda p: p.stem)
 def test_the_calibration_configs_are_worlds(config):
     """Every config the search tried (docs/synthetic-world.md) still makes a dense world."""
     conf = synth.world_config("dense", {"street_length": 35.0}, config)

@@ -97,13 +97,14 @@ class Weather:
     never not at all). ``repeatability``: a factor on every detection probability in that
     session. ``saliency_change``: the share of a point's saliency drawn anew in each query
     session (another light picks other corners), so that the map's counts predict less well what
-    a query detects. All zero / one: version 3's query side."""
+    a query detects. Empty tuples and zero (the defaults, for any number of query sessions):
+    version 3's query side."""
 
-    change: Tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    change: Tuple[float, ...] = ()  # empty: no change in any session
     class_change: Dict[str, float] = field(
         default_factory=lambda: dict(facade=1.0, pole=1.0, foliage=1.0, ground=1.0, car=1.0)
     )
-    repeatability: Tuple[float, ...] = (1.0, 1.0, 1.0, 1.0, 1.0, 1.0)
+    repeatability: Tuple[float, ...] = ()  # empty: 1 in every session
     saliency_change: float = 0.0
 
 
@@ -263,11 +264,11 @@ def check(conf: WorldConfig, source) -> WorldConfig:
             raise InputError(source, f"seasons.{name}.day: {season.day} is not a day of the year (1..365)")
     w = conf.weather
     for key in ("change", "repeatability"):
-        if len(getattr(w, key)) != len(conf.query_seasons):
+        if getattr(w, key) and len(getattr(w, key)) != len(conf.query_seasons):
             raise InputError(source, f"weather.{key}: one value per query session ({len(conf.query_seasons)})")
     if (
-        min(w.change) < 0
-        or min(w.repeatability) < 0
+        min(w.change, default=0) < 0
+        or min(w.repeatability, default=1) < 0
         or not 0 <= w.saliency_change <= 1
         or conf.depth_noise < 0
         or conf.view_change < 0

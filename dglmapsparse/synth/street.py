@@ -246,7 +246,7 @@ def detect(world, tree, conf: WorldConfig, centre, R, session, rng):
     rate = np.array([conf.detect[c] for c in CLASSES])[cls]
     k = session - len(conf.map_seasons)  # the query session's index in Weather's tuples (< 0: a map session)
     saliency = world.saliency[idx] if k < 0 or world.query_saliency is None else world.query_saliency[idx, k]
-    if k >= 0:
+    if k >= 0 and conf.weather.repeatability:
         rate = rate * conf.weather.repeatability[k]
     p = np.minimum(1.0, rate * saliency)
     # Resolution: beyond resolution_depth a texture's detail shrinks below the detector's finest
@@ -300,7 +300,7 @@ def weather_change(world, conf: WorldConfig, seed, session):
     """(N, DIM) float32: every point's descriptor change in this query session (``Weather``), the
     same for all its observations in the session; None for a map session or a calm one."""
     k = session - len(conf.map_seasons)
-    if k < 0 or conf.weather.change[k] == 0:
+    if k < 0 or not conf.weather.change or conf.weather.change[k] == 0:
         return None
     scale = conf.weather.change[k] * np.array([conf.weather.class_change[c] for c in CLASSES])[world.cls]
     direction = np.random.default_rng([seed, 29, session]).standard_normal((len(world.cls), DIM), dtype=np.float32)
