@@ -100,13 +100,10 @@ def run_world(out, preset, seed, overrides, config, selection_seeds, conf, rando
     return baselines.collect(out), info
 
 
-def cells(records, paper=None):
-    """{row: (4 sizes, 3 thresholds) recall} at the paper's four sizes (its fractions of the full
-    map), each curve interpolated at equal #kpts and averaged over slices and seeds."""
-    at = table1.sizes(records, paper)
-    sparse = [r for r in records if r["method"] in ROWS and r["recall"]]
-    by_key = {key: evaluate.interpolate_recall(sparse, at, key) for key in KEYS}
-    return at, {row: np.array([by_key[key][row] for key in KEYS]).T for row in ROWS}
+def cells(records):
+    """(sizes, {row: (4 sizes, 3 thresholds) recall}) at the paper's four sizes (its fractions of
+    the full map), each curve interpolated at equal #kpts and averaged over slices and seeds."""
+    return seed_sweep.smallest_sizes(records, n_sizes=4, methods=ROWS, sizes="paper")
 
 
 def paper_cells(paper):
@@ -170,7 +167,7 @@ def main(seeds, preset="dense", config=None, street_length=None, selection_seeds
         out.mkdir(parents=True, exist_ok=True)
         records, info = run_world(out, preset, seed, overrides, config, selection_seeds, conf, random_fractions,
                                   ilp_fractions, only)  # fmt: skip
-        at, measured = cells(records, paper)
+        at, measured = cells(records)
         fig = compare(measured, paper)
         world = seed_sweep.world_row(seed, out / "world", info)
         print("\n".join([f"\n## world seed {seed}"] + table(at, measured, paper) + summary_lines(fig)))
@@ -178,7 +175,7 @@ def main(seeds, preset="dense", config=None, street_length=None, selection_seeds
         report["seeds"][seed] = dict(at=at, cells=measured, figures=fig, world=world)
         all_records += [dict(r, slice=f"{seed}/{r['slice']}") for r in records]
     if len(seeds) > 1:
-        at, measured = cells(all_records, paper)
+        at, measured = cells(all_records)
         fig = compare(measured, paper)
         print("\n".join([f"\n## seeds {','.join(map(str, seeds))} together"] + table(at, measured, paper)
                         + summary_lines(fig)))  # fmt: skip

@@ -178,7 +178,7 @@ def test_calibrate_table_compares_the_36_cells():
             j = min(max(i - 1, 0), 3)
             rec = {k: paper["rows"][row][k][j] for k in calibrate.KEYS}
             records.append(dict(method=row, slice="s", seed=0, n_kpts=size, recall=rec, n_queries=10))
-    at, cells = calibrate.cells(records, paper)
+    at, cells = calibrate.cells(records)
     assert list(at) == paper["sizes_kpts"]
     fig = calibrate.compare(cells, paper)
     assert fig["mae"] == pytest.approx(0) and fig["ordering"] == 12 and fig["done"]

@@ -8,6 +8,7 @@ facade motifs (all neutral by default: they draw nothing then).
 May import: synth.presets.
 """
 
+import functools
 from dataclasses import dataclass
 from typing import Optional, Tuple
 
@@ -31,7 +32,7 @@ class World:
     saliency: np.ndarray  # (N,) per-point repeatability, relative to its class's mean
     # (N, n query sessions) the saliency in each query session (Weather.saliency_change), None: saliency
     query_saliency: Optional[np.ndarray] = None
-    # (N, 4) rows of VIEW_WORDS that turn each point's descriptor with the viewing direction (view_change)
+    # (N, 4) rows of view_table() that turn each point's descriptor with the viewing direction (view_change)
     view_words: Optional[np.ndarray] = None
     motif: Optional[np.ndarray] = None  # (N,) motif point of each repeated facade point, -1: none (facade_repeat)
 
@@ -261,10 +262,16 @@ def detect(world, tree, conf: WorldConfig, centre, R, session, rng):
 
 
 N_VIEW_WORDS = 8192
-# directions a descriptor turns in as the view changes: each point combines four of them, so that
-# no two points turn alike (a table, not an (N, DIM) array per point)
-VIEW_WORDS = np.random.default_rng([DIM, N_VIEW_WORDS]).normal(size=(N_VIEW_WORDS, DIM)).astype(np.float32)
-VIEW_WORDS /= np.linalg.norm(VIEW_WORDS, axis=1, keepdims=True)
+
+
+@functools.lru_cache(maxsize=1)
+def view_table():
+    """Directions a descriptor turns in as the view changes: each point combines four of them, so
+    that no two points turn alike (a table, not an (N, DIM) array per point); drawn on first use."""
+    words = np.random.default_rng([DIM, N_VIEW_WORDS]).normal(size=(N_VIEW_WORDS, DIM)).astype(np.float32)
+    return words / np.linalg.norm(words, axis=1, keepdims=True)
+
+
 GOLDEN = (1 + 5**0.5) / 2  # the second turn's rate: incommensurate, so that no two directions look alike
 
 
@@ -273,7 +280,7 @@ def view_change(world, ids, centre, conf: WorldConfig):
     with the azimuth of the viewing ray, of norm about ``view_change``."""
     ray = centre[None, :2] - world.xyz[ids, :2]
     phi = (np.arctan2(ray[:, 1], ray[:, 0]) / np.deg2rad(conf.view_scale_deg))[:, None]
-    w = VIEW_WORDS[world.view_words[ids]]  # (n, 4, DIM)
+    w = view_table()[world.view_words[ids]]  # (n, 4, DIM)
     turn = (
         w[:, 0] * np.cos(phi) + w[:, 1] * np.sin(phi) + w[:, 2] * np.cos(GOLDEN * phi) + w[:, 3] * np.sin(GOLDEN * phi)
     )
