@@ -10,16 +10,26 @@ the test camera's map images observe (``on cam1 side``), the share of those imag
 any (``cam1 images empty``), their mean track length and mean depth (distance from the map
 cameras that observe them), and from the evaluation the share of test queries localized and their median 2D-3D matches.
 
-May import: dglmapsparse; the world's truth files, as an analysis (never a method's input).
+``--oracle`` reports instead what ILP(query) knows and the others do not (issue 36): per class, the
+share of the map's points, observations and test-query inliers (the test queries' inlier 2D-3D
+matches on the full map, ``queries_test.npz``); how many test-query inliers per kept keypoint the
+points with the most of them hold, against the map's mean, at given shares of the kpts (the
+ceiling on ILP(query)'s advantage over Random); per selection, the test-query inliers it keeps per
+query; and each selection's recall if a query registered only with at least ``--min-inliers``
+inliers (COLMAP's ``image_registrator`` defaults ask 30, ``kapture_pycolmap_localize.py`` none).
+
+May import: dglmapsparse, baselines, table1; the world's truth files, as an analysis (never a method's input).
 """
 
 import argparse
 import json
 from pathlib import Path
 
+import baselines
 import numpy as np
+import table1
 
-from dglmapsparse import graph, select_points, sparsify, synth
+from dglmapsparse import evaluate, graph, select_points, sparsify, synth
 
 
 def map_classes(world, slice_name):
@@ -97,6 +107,73 @@ def profile(run, slice_name, budgets, methods=("random", "ilp-map", "ilp-query")
     return lines
 
 
+def query_inliers(graph_dir):
+    """Per map point, the number of test queries holding it as an inlier on the full map; and the
+    (query, point) pairs."""
+    q = graph.load_query_arrays(graph_dir, "test")
+    return np.bincount(q["point"], minlength=graph.load_meta(graph_dir)["n_points"]), q
+
+
+def oracle(run, slice_name):
+    """Markdown: per class, the share of the points, observations and test-query inliers; then the
+    oracle ceiling (``baselines.oracle_ceiling``) at the paper's four shares of the kpts."""
+    run = Path(run)
+    m, q = query_inliers(run / "graphs" / slice_name)
+    lines = [f"test queries {len(q['image_names'])}, inliers per query {len(q['point']) / len(q['image_names']):.1f}"]
+    cls = map_classes(run / "world", slice_name)
+    if cls is not None:
+        count = point_geometry(run / "graphs" / slice_name)[0]
+        lines += ["", "| class | points | observations | test-query inliers |", "|---|---|---|---|"]
+        for k, name in enumerate(synth.CLASSES):
+            s = cls == k
+            lines.append(
+                f"| {name} | {s.mean():.2f} | {count[s].sum() / count.sum():.2f} | {m[s].sum() / m.sum():.2f} |"
+            )
+    lines += ["", "| share of kpts | points | top points' inliers per kpt / the map's | inliers kept per query |"]
+    lines += ["|---|---|---|---|"]
+    for f, n, ratio, per_query in baselines.oracle_ceiling(run / "graphs" / slice_name, table1.paper_fractions()):
+        lines.append(f"| {f:.2%} | {n:,} | {ratio:.1f} | {per_query:.1f} |")
+    return lines
+
+
+def registered_recall(queries, min_inliers):
+    """Recall at each threshold if a query registered only with at least ``min_inliers`` inliers."""
+    out = {}
+    for key, (t, r) in evaluate.THRESHOLDS.items():
+        ok = [
+            q["localized"] and q["n_inliers"] >= min_inliers and q["position_error_m"] is not None
+            and q["position_error_m"] <= t and q["rotation_error_deg"] <= r
+            for q in queries
+        ]  # fmt: skip
+        out[key] = float(np.mean(ok)) if ok else 0.0
+    return out
+
+
+def coverage(run, slice_name, min_inliers=30):
+    """Markdown: per evaluated selection, its share of the kpts, the test-query inliers it keeps per
+    query (mean; share of queries with >= 5), recall, and recall with ``min_inliers``."""
+    run = Path(run)
+    m, q = query_inliers(run / "graphs" / slice_name)
+    count = point_geometry(run / "graphs" / slice_name)[0]
+    n_q = len(q["image_names"])
+    head = ["selection", "kpts", "inliers kept per query", "queries keeping >= 5", "recall (0.25 m, 2°)",
+            f"with >= {min_inliers} inliers"]  # fmt: skip
+    lines = ["| " + " | ".join(head) + " |", "|---" * len(head) + "|"]
+    for res in sorted((run / "evals" / slice_name).glob("*/results.json")):
+        sel = run / "selections" / slice_name / f"{res.parent.name}.json"
+        if not sel.is_file():
+            continue
+        kept = np.zeros(len(m), bool)
+        kept[np.array(sparsify.read_selection(sel).points, dtype=np.int64)] = True
+        per_query = np.bincount(q["image"][kept[q["point"]]], minlength=n_q)
+        r = json.loads(res.read_text())
+        strict = registered_recall(r["queries"], min_inliers)["0.25m_2deg"]
+        row = [res.parent.name, f"{count[kept].sum() / count.sum():.2%}", f"{per_query.mean():.1f}"]
+        row += [f"{(per_query >= 5).mean():.2f}", f"{r['recall']['0.25m_2deg']:.3f}", f"{strict:.3f}"]
+        lines.append("| " + " | ".join(row) + " |")
+    return lines
+
+
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--run", required=True, type=Path, help="a run folder of experiments/run_experiment.py")
@@ -104,9 +181,14 @@ if __name__ == "__main__":
     parser.add_argument("--budgets", default="125,250", help="comma-separated point budgets")
     parser.add_argument("--methods", default="random,ilp-map,ilp-query", help="comma-separated study rows")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--oracle", action="store_true", help="what ILP(query) knows (see above)")
+    parser.add_argument("--min-inliers", type=int, default=30, help="with --oracle: registration's minimum")
     args = parser.parse_args()
     slices = args.slices.split(",") if args.slices else sorted(p.name for p in (args.run / "evals").iterdir())
     for name in slices:
         print(f"\n## {args.run.name} {name}\n")
+        if args.oracle:
+            print("\n".join(oracle(args.run, name) + [""] + coverage(args.run, name, args.min_inliers)))
+            continue
         budgets = [int(b) for b in args.budgets.split(",")]
         print("\n".join(profile(args.run, name, budgets, args.methods.split(","), seed=args.seed)))

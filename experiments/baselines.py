@@ -287,3 +287,23 @@ def run(out, world, slices, methods, budgets, seeds, conf=None, timings=None, va
                                               cameras)[1]))  # fmt: skip
     shutil.rmtree(out / "tmp", ignore_errors=True)
     return timings
+
+
+def oracle_ceiling(gdir, fractions):
+    # ILP(query) below K points per query keeps the points with the most test-query inliers; Random
+    # keeps the mean: their ratio bounds what knowing the test queries buys (issue 36)
+    """[(share of the kpts, points, top points' test-query inliers per kpt / the map's, test-query
+    inliers they keep per query)]: the points with the most test-query inliers first (ties by id)."""
+    g, meta = graph.load_graph(gdir)
+    count = np.bincount(g.edges(etype=graph.VISIBILITY)[1].numpy(), minlength=meta["n_points"])
+    q = graph.load_query_arrays(gdir, "test")
+    m = np.bincount(q["point"], minlength=meta["n_points"])
+    order = np.lexsort((np.arange(len(m)), -m))
+    kpts = np.cumsum(count[order])
+    mean = m.sum() / max(count.sum(), 1)
+    rows = []
+    for f in fractions:
+        top = order[kpts <= f * count.sum()]
+        ratio = m[top].sum() / max(count[top].sum(), 1) / mean if mean else float("nan")
+        rows.append((float(f), int(len(top)), float(ratio), float(m[top].sum() / max(len(q["image_names"]), 1))))
+    return rows

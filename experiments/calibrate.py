@@ -4,6 +4,7 @@
                                     [--street-length M] [--selection-seeds 0,1,2]
                                     [--random-fractions ...] [--ilp-fractions ...]
                                     [--ilp-max-nodes 1000] [--slices slice1] [--json FILE] [--runs DIR]
+                                    [--screen]
 
 For each world seed it writes the world (``synth``, the preset with ``--world-config`` and, for a
 quicker search, a shorter street: fewer images per slice at the same density per image), and on
@@ -20,6 +21,14 @@ cell, whether ILP(query) > ILP(map) > Random in every (size, threshold) cell, th
 the smallest size, (0.25 m, 2°), against the paper's, and the world's map-side statistics
 (keypoints per map image, observations per point, the descriptor probe). ``--json FILE`` also
 writes them. Every finished stage is reused (``runs/calibrate-...``).
+
+It also prints, per test slice, the *oracle ceiling*: the test-query inliers per kept keypoint of the
+points holding the most of them (what ILP(query) may select, knowing the test queries' inliers on
+the full map), over the map's mean (what Random keeps), at the paper's four shares of the kpts.
+It bounds ILP(query)'s advantage over Random. On the paper's rows ILP(query) reaches, at 3 and
+5 x 10^4 kpts, what Random reaches at 2.1 and 2.6 times the kpts. ``--screen`` stops after the
+test queries' localization on the full map: it writes no sparse map and runs no ILP, a first look
+at a config in minutes.
 
 May import: dglmapsparse, baselines, probe_world, run_experiment, seed_sweep, table1.
 """
@@ -58,6 +67,11 @@ def test_slices(world):
     return [s for s in slices if s != val]
 
 
+def ceiling_lines(name, rows):
+    return [f"oracle ceiling {name}: " + "; ".join(f"{f:.2%} of the kpts: {r:.1f}x ({k:.1f} inliers per query)"
+                                                   for f, _, r, k in rows)]  # fmt: skip
+
+
 def budgets(n_points, fractions):
     return sorted({max(1, int(round(f * n_points))) for f in fractions})
 
@@ -77,14 +91,15 @@ def write_world(world, preset, seed, overrides, config, only=None):
 
 
 def run_world(out, preset, seed, overrides, config, selection_seeds, conf, random_fractions, ilp_fractions,
-              only=None):  # fmt: skip
+              only=None, screen=False):  # fmt: skip
     """Write one world (or its slices ``only``) and evaluate the three baselines on its test
-    slices; returns the records and world.json."""
+    slices (with ``screen``, only localize the test queries); returns the records, world.json and
+    each test slice's oracle ceiling."""
     world = out / "world"
     stage(f"synth {preset} {seed}", world, lambda: write_world(world, preset, seed, overrides, config, only), {})
     synth.check_same_world(world, preset, seed, config, overrides)
     info = json.loads((world / "world.json").read_text())
-    timings = {}
+    timings, ceilings = {}, {}
     for name in [s for s in test_slices(world) if not only or s in only]:
         sl, loc, gdir = world / name, out / "localized" / name / "test", out / "graphs" / name
         pairs = sl / "pairs_query_map.txt"
@@ -92,12 +107,15 @@ def run_world(out, preset, seed, overrides, config, selection_seeds, conf, rando
               lambda: localize.main(sl / "map", sl / "query", pairs, loc, sensors=["cam1"]), timings)  # fmt: skip
         stage(f"graph {name}", gdir, lambda: graph.main(sl / "map", gdir, {"test": loc}, splits=["cam1=test"]),
               timings)  # fmt: skip
+        ceilings[name] = baselines.oracle_ceiling(gdir, table1.paper_fractions())
+        if screen:
+            continue
         n = info["slices"][name]["n_map_points"]
         baselines.evaluate_slice(out, sl, name, gdir, ["random"], budgets(n, random_fractions), selection_seeds,
                                  conf, timings)  # fmt: skip
         baselines.evaluate_slice(out, sl, name, gdir, ["ilp-map", "ilp-query"], budgets(n, ilp_fractions),
                                  selection_seeds, conf, timings)  # fmt: skip
-    return baselines.collect(out), info
+    return ([] if screen else baselines.collect(out)), info, ceilings
 
 
 def cells(records):
@@ -154,7 +172,7 @@ def summary_lines(fig):
 
 def main(seeds, preset="dense", config=None, street_length=None, selection_seeds=(0, 1, 2), runs=ROOT / "runs",
          random_fractions=RANDOM_FRACTIONS, ilp_fractions=ILP_FRACTIONS, max_nodes=kcover.MAX_NODES, json_out=None,
-         only=None):  # fmt: skip
+         only=None, screen=False):  # fmt: skip
     paper = table1.read_paper()
     overrides = {"street_length": street_length} if street_length else None
     conf = kcover.KCoverConfig(solver="cbc", max_nodes=max_nodes)
@@ -165,16 +183,21 @@ def main(seeds, preset="dense", config=None, street_length=None, selection_seeds
                        f"-{'-'.join(only)}" if only else ""])  # fmt: skip
         out = (Path(runs) / f"calibrate-{preset}-{seed}{tag}").absolute()
         out.mkdir(parents=True, exist_ok=True)
-        records, info = run_world(out, preset, seed, overrides, config, selection_seeds, conf, random_fractions,
-                                  ilp_fractions, only)  # fmt: skip
+        records, info, ceilings = run_world(out, preset, seed, overrides, config, selection_seeds, conf,
+                                            random_fractions, ilp_fractions, only, screen)  # fmt: skip
+        world = seed_sweep.world_row(seed, out / "world", info)
+        print("\n".join([f"\n## world seed {seed}"] + sum((ceiling_lines(k, v) for k, v in ceilings.items()), [])))
+        if screen:
+            print("\n".join(seed_sweep.world_table([world])), flush=True)
+            report["seeds"][seed] = dict(world=world, ceilings=ceilings)
+            continue
         at, measured = cells(records)
         fig = compare(measured, paper)
-        world = seed_sweep.world_row(seed, out / "world", info)
-        print("\n".join([f"\n## world seed {seed}"] + table(at, measured, paper) + summary_lines(fig)))
+        print("\n".join(table(at, measured, paper) + summary_lines(fig)))
         print("\n".join(seed_sweep.world_table([world])), flush=True)
-        report["seeds"][seed] = dict(at=at, cells=measured, figures=fig, world=world)
+        report["seeds"][seed] = dict(at=at, cells=measured, figures=fig, world=world, ceilings=ceilings)
         all_records += [dict(r, slice=f"{seed}/{r['slice']}") for r in records]
-    if len(seeds) > 1:
+    if len(seeds) > 1 and not screen:
         at, measured = cells(all_records)
         fig = compare(measured, paper)
         print("\n".join([f"\n## seeds {','.join(map(str, seeds))} together"] + table(at, measured, paper)
@@ -201,10 +224,11 @@ if __name__ == "__main__":
         "--slices",
         help="write and evaluate only these slices (comma-separated, e.g. slice1): a first look while searching",
     )
+    parser.add_argument("--screen", action="store_true", help="stop after the full-map localization: the ceiling")
     args = parser.parse_args()
     try:
         main(args.seeds, args.preset, args.world_config, args.street_length, args.selection_seeds, args.runs,
              args.random_fractions, args.ilp_fractions, args.ilp_max_nodes, args.json,
-             args.slices.split(",") if args.slices else None)  # fmt: skip
+             args.slices.split(",") if args.slices else None, args.screen)  # fmt: skip
     except InputError as e:
         sys.exit(f"calibrate: error: {e}")

@@ -56,13 +56,18 @@ def read_paper(path=PAPER):
     return json.loads(Path(path).read_text())
 
 
+def paper_fractions(paper=None):
+    """Table 1's four sizes as shares of the paper's full map (1.07 % to 7.1 %)."""
+    paper = paper or read_paper()
+    return np.asarray(paper["sizes_kpts"], float) / paper["full_map_kpts"]
+
+
 def sizes(records, paper=None):
     """The four Table 1 map sizes (#kpts) of this run: the paper's fractions of its full map."""
-    paper = paper or read_paper()
     full = [r["n_kpts"] for r in records if r["method"] == "full"]
     if not full:
         return np.array([])
-    return np.round(np.mean(full) * np.asarray(paper["sizes_kpts"], float) / paper["full_map_kpts"])
+    return np.round(np.mean(full) * paper_fractions(paper))
 
 
 def per_seed(records, at, key):

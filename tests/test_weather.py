@@ -210,6 +210,44 @@ def test_calibrate_runs_the_three_baselines_on_a_world(tmp_path):
     assert not list((tmp_path / "calibrate-tiny-4").glob("**/labels_*.npz"))
     again = calibrate_cli(args)
     assert again.returncode == 0 and "[synth tiny 4] reusing" in again.stdout and "] ..." not in again.stdout
+    # the oracle ceiling: the points with the most test-query inliers, per kpt, over the map's mean
+    run = tmp_path / "calibrate-tiny-4"
+    rows = seed["ceilings"]["slice0"]
+    q = np.load(run / "graphs" / "slice0" / "queries_test.npz")
+    assert [r[0] for r in rows] == pytest.approx([3e4 / 2.8e6, 5e4 / 2.8e6, 1e5 / 2.8e6, 2e5 / 2.8e6])
+    assert all(a[1] <= b[1] for a, b in zip(rows, rows[1:]))  # more kpts, at least as many points
+    assert all(r[2] >= 1 and r[3] <= len(q["point"]) / len(q["image_names"]) for r in rows)
+    analysis = subprocess.run([sys.executable, str(ROOT / "experiments" / "analysis.py"), "--run", str(run),
+                               "--oracle"], capture_output=True, text=True)  # fmt: skip
+    assert analysis.returncode == 0, analysis.stderr[-2000:]
+    assert "| facade |" in analysis.stdout and "| ilp-query-" in analysis.stdout
+
+
+def test_calibrate_screen_localizes_and_stops(tmp_path):
+    """--screen writes the world and localizes the test queries, then only reports the ceiling."""
+    args = ["--seeds", "5", "--preset", "tiny", "--screen", "--runs", str(tmp_path), "--json", str(tmp_path / "s.json")]
+    result = calibrate_cli(args)
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert "oracle ceiling slice0: 1.07% of the kpts" in result.stdout and "mean absolute error" not in result.stdout
+    run = tmp_path / "calibrate-tiny-5"
+    assert (run / "graphs" / "slice0" / "queries_test.npz").is_file()
+    assert not (run / "evals").exists() and not (run / "selections").exists()
+    assert len(json.loads((tmp_path / "s.json").read_text())["seeds"]["5"]["ceilings"]["slice0"]) == 4
+
+
+def test_registration_minimum_rescoring():
+    """analysis.registered_recall: a query counts only if it is within the threshold with enough inliers."""
+    sys.path.insert(0, str(ROOT / "experiments"))
+    import analysis
+
+    queries = [
+        dict(localized=True, n_inliers=40, position_error_m=0.1, rotation_error_deg=1.0),
+        dict(localized=True, n_inliers=12, position_error_m=0.1, rotation_error_deg=1.0),
+        dict(localized=True, n_inliers=50, position_error_m=3.0, rotation_error_deg=4.0),
+        dict(localized=False, n_inliers=0, position_error_m=None, rotation_error_deg=None),
+    ]
+    assert analysis.registered_recall(queries, 0) == {"0.25m_2deg": 0.5, "0.5m_5deg": 0.5, "5m_10deg": 0.75}
+    assert analysis.registered_recall(queries, 30) == {"0.25m_2deg": 0.25, "0.5m_5deg": 0.25, "5m_10deg": 0.5}
 
 
 @pytest.mark.parametrize("config", sorted((ROOT / "data" / "calibration").glob("*.json")), ids=lambda p: p.stem)
