@@ -10,6 +10,13 @@ the number of keypoint descriptors left, which equals the selected points' obser
 A *selection* is a JSON file (``format: dglmapsparse-selection``) holding the kept point ids and
 the method, budget and seed that produced it; ``select`` writes them, ``write_selection`` too.
 
+``--sensors cam1`` (``camera_map``) writes instead the part of the map that those cameras' images
+make: their records, poses and every feature file unchanged (keypoints, descriptors, global
+features), the points they observe with only their observations, renumbered as above. That is
+the paper's spatial split (its Table 2): each camera's map images make a map of their own, camera
+0's for training, camera 1's for the test, and the test queries retrieve among camera 1's map
+images only. A point both cameras see keeps the chosen cameras' observations.
+
 May import: io_utils, kapture_io.
 """
 
@@ -37,12 +44,14 @@ from .kapture_io import (
     read_image_features,
     read_map_kapture,
     read_map_observations,
+    write_image_subset,
 )
 
 logger = logging.getLogger(__name__)
 
 SELECTION_FORMAT = "dglmapsparse-selection"
 PROVENANCE = "sparsify.json"
+CAMERA_MAP = "camera_map.json"  # a camera map is a whole map (evaluate records it as "full"), not a selection
 
 
 @dataclass
@@ -198,6 +207,39 @@ def main(map_path, selection_path, out):
     return provenance
 
 
+def camera_map(map_path, sensors, out):
+    """The map of the images of ``sensors`` (see above); returns its provenance."""
+    map_path, out = Path(map_path), Path(out)
+    kd, images, _ = read_map_kapture(map_path)
+    unknown = sorted(set(sensors) - set(images.sensor_ids))
+    if unknown:
+        raise InputError(map_path / "sensors" / "records_camera.txt", f"no image of camera {unknown[0]}")
+    (keypoints_type, _), (point, image, keypoint) = read_map_observations(kd, map_path, images, len(kd.points3d))
+    kept_image = np.isin(images.sensor, [images.sensor_ids.index(s) for s in sensors])
+    kept = kept_image[image]
+    points = np.unique(point[kept])
+    if not len(points):
+        raise InputError(map_path / "reconstruction" / "observations.txt", f"camera {sensors} observes no point")
+    new_point = np.searchsorted(points, point[kept])
+    names = [n for n, k in zip(images.names, kept_image) if k]
+    with atomic_dir(out) as tmp:
+        write_image_subset(tmp, [map_path], names)
+        observations = kapture.Observations()
+        for p, i, k in zip(new_point.tolist(), image[kept].tolist(), keypoint[kept].tolist()):
+            observations.add(p, keypoints_type, images.names[i], k)
+        kcsv.points3d_to_file(kcsv.get_csv_fullpath(kapture.Points3d, str(tmp)), kapture.Points3d(kd.points3d[points]))
+        kcsv.observations_to_file(kcsv.get_csv_fullpath(kapture.Observations, str(tmp)), observations)
+        np.savetxt(tmp / "source_point_ids.txt", points, fmt="%d")
+        provenance = {
+            "source_map": str(map_path.absolute()), "sensors": list(sensors),
+            "n_points": int(len(points)), "n_kpts": int(kept.sum()), "n_images": len(names), "images": names,
+        }  # fmt: skip
+        (tmp / CAMERA_MAP).write_text(to_json(provenance, indent=1) + "\n")
+    print(f"{out}: the map of {', '.join(sensors)}: {len(names)} of {len(images.names)} images, "
+          f"{len(points)} of {len(kd.points3d)} points, {int(kept.sum())} kpts")  # fmt: skip
+    return provenance
+
+
 def read_provenance(map_path):
     """The selection that produced a sparsified map, or None for a map we did not sparsify."""
     path = Path(map_path) / PROVENANCE
@@ -206,9 +248,14 @@ def read_provenance(map_path):
 
 def add_arguments(parser: argparse.ArgumentParser):
     parser.add_argument("--map", required=True, help="kapture map (points3d, observations, features)")
-    parser.add_argument("--select", required=True, help="selection file (JSON, written by `dglmapsparse select`)")
+    what = parser.add_mutually_exclusive_group(required=True)
+    what.add_argument("--select", help="selection file (JSON, written by `dglmapsparse select`)")
+    what.add_argument("--sensors", help="comma-separated cameras: write the map of their images instead")
     parser.add_argument("--out", required=True, help="output folder for the sparsified kapture map")
 
 
 def run(args):
-    main(args.map, args.select, args.out)
+    if args.sensors:
+        camera_map(args.map, args.sensors.split(","), args.out)
+    else:
+        main(args.map, args.select, args.out)

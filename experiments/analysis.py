@@ -32,13 +32,21 @@ import table1
 from dglmapsparse import evaluate, graph, select_points, sparsify, synth
 
 
-def map_classes(world, slice_name):
-    """Hidden class of every map point of a slice, or None when the world has no truth file."""
+def map_classes(world, slice_name, map_dir=None):
+    """Hidden class of every map point of a slice (of ``map_dir``'s points, when that is a map made
+    from the slice's, e.g. camera 1's: its ``source_point_ids.txt``), or None without a truth file."""
     truth = Path(world) / slice_name / "truth" / "world.npz"
     if not truth.is_file():
         return None
     with np.load(truth) as z:
-        return z["cls"][z["map_point_world_id"]]
+        cls = z["cls"][z["map_point_world_id"]]
+    ids = Path(map_dir) / "source_point_ids.txt" if map_dir else None
+    return cls[np.loadtxt(ids, dtype=np.int64, ndmin=1)] if ids and ids.is_file() else cls
+
+
+def graph_classes(run, slice_name):
+    """Hidden class of every point of the slice's graph in a run folder (whichever map it was built on)."""
+    return map_classes(Path(run) / "world", slice_name, graph.load_meta(Path(run) / "graphs" / slice_name)["map"])
 
 
 def class_mix(out, world, slice_name, budgets, methods, seed):
@@ -82,7 +90,7 @@ def point_geometry(graph_dir, sensor="cam1"):
 def profile(run, slice_name, budgets, methods=("random", "ilp-map", "ilp-query"), seed=0):
     """Markdown table of what each selection of one slice keeps and how it localizes."""
     run = Path(run)
-    cls = map_classes(run / "world", slice_name)
+    cls = graph_classes(run, slice_name)
     count, depth, on_side, visibility = point_geometry(run / "graphs" / slice_name)
     head = ["selection", "kpts", "on cam1 side", "cam1 images empty", "track length", "depth (m)", "stable",
             "localized", "median matches"]  # fmt: skip
@@ -120,7 +128,7 @@ def oracle(run, slice_name):
     run = Path(run)
     m, q = query_inliers(run / "graphs" / slice_name)
     lines = [f"test queries {len(q['image_names'])}, inliers per query {len(q['point']) / len(q['image_names']):.1f}"]
-    cls = map_classes(run / "world", slice_name)
+    cls = graph_classes(run, slice_name)
     if cls is not None:
         count = point_geometry(run / "graphs" / slice_name)[0]
         lines += ["", "| class | points | observations | test-query inliers |", "|---|---|---|---|"]

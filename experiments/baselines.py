@@ -17,8 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
-from dglmapsparse import evaluate, graph, kcover, labels, localize, select_points, sparsify
-from dglmapsparse.io_utils import to_json
+from dglmapsparse import evaluate, graph, kcover, labels, localize, pairs, select_points, sparsify
+from dglmapsparse.io_utils import atomic_dir, to_json
 
 DETERMINISTIC = {"ilp-map", "ilp-query"}  # run once, with the first seed
 CAMERAS = ("cam0", "cam1")  # the training camera, the held-out camera (synthetic names; CMU's are c0, c1)
@@ -67,6 +67,25 @@ def prepare_slice(out, slice_dir, name, held_out, timings, n_labels=500, cameras
         labels.main(gdir, "train", n_labels, label_ilp or kcover.KCoverConfig())
         timings[f"label {name}"] = round(time.perf_counter() - t, 1)
     return gdir
+
+
+def camera_slice(slice_dir, out, camera, topk=None):
+    """A slice folder at ``out`` whose map is the map of ``camera``'s images (``sparsify
+    --sensors``, the paper's spatial split), the slice's queries (a link) and the query-map pairs
+    retrieved anew among that map's images (top ``topk``, kapture-localization's pairing), or with
+    no ``topk`` (a world paired by true poses) the slice's pairs to those images."""
+    slice_dir = Path(slice_dir)
+    with atomic_dir(out) as tmp:
+        sparsify.camera_map(slice_dir / "map", [camera], tmp / "map")
+        (tmp / "query").symlink_to((slice_dir / "query").absolute())
+        if topk:
+            rows = pairs.retrieve(tmp / "query", tmp / "map", topk)
+        else:
+            names = set(json.loads((tmp / "map" / sparsify.CAMERA_MAP).read_text())["images"])
+            rows = [r.split(", ") for r in (slice_dir / "pairs_query_map.txt").read_text().splitlines()
+                    if not r.startswith("#") and r.split(", ")[1] in names]  # fmt: skip
+        pairs.write_table(tmp / "pairs_query_map.txt", rows)
+    return out
 
 
 def evaluate_slice(out, slice_dir, name, gdir, methods, budgets, seeds, conf, timings, camera=CAMERAS[1]):

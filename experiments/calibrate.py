@@ -4,12 +4,14 @@
                                     [--street-length M] [--selection-seeds 0,1,2]
                                     [--random-fractions ...] [--ilp-fractions ...]
                                     [--ilp-max-nodes 1000] [--slices slice1] [--json FILE] [--runs DIR]
-                                    [--screen]
+                                    [--test-map camera|both] [--screen]
 
 For each world seed it writes the world (``synth``, the preset with ``--world-config`` and, for a
 quicker search, a shorter street: fewer images per slice at the same density per image), and on
-every test slice (all but the first, as the study splits them) localizes the test queries
-(camera 1) on the full map, builds the graph with them, and evaluates the full map, Random
+every test slice (all but the first, as the study splits them) makes the test map as the paper
+splits it (its Table 2: camera 1's map images, ``sparsify --sensors cam1``, the pairs retrieved
+anew among them; ``--test-map both`` keeps the whole map), localizes the test queries (camera 1)
+on it, builds the graph with them, and evaluates the full map, Random
 (``--selection-seeds``), ILP(map) and ILP(query) at point budgets given as fractions of the
 slice's map points (so that a shorter street gets the same sizes per image). The ILPs run with
 the study's deterministic node limit: no cell depends on the machine's speed. No GNN is trained,
@@ -91,7 +93,7 @@ def write_world(world, preset, seed, overrides, config, only=None):
 
 
 def run_world(out, preset, seed, overrides, config, selection_seeds, conf, random_fractions, ilp_fractions,
-              only=None, screen=False):  # fmt: skip
+              only=None, screen=False, test_map="camera"):  # fmt: skip
     """Write one world (or its slices ``only``) and evaluate the three baselines on its test
     slices (with ``screen``, only localize the test queries); returns the records, world.json and
     each test slice's oracle ceiling."""
@@ -102,6 +104,13 @@ def run_world(out, preset, seed, overrides, config, selection_seeds, conf, rando
     timings, ceilings = {}, {}
     for name in [s for s in test_slices(world) if not only or s in only]:
         sl, loc, gdir = world / name, out / "localized" / name / "test", out / "graphs" / name
+        if test_map == "camera":  # the paper's: camera 1's map images make the test map
+            look = info["config"]["retrieval"]
+            topk = look["query_topk"] if look["pairs"] == "retrieval" else None
+            sl = out / "camera_maps" / name
+            stage(
+                f"camera-1 map of {name}", sl, lambda: baselines.camera_slice(world / name, sl, "cam1", topk), timings
+            )
         pairs = sl / "pairs_query_map.txt"
         stage(f"localize {name} test queries", loc,
               lambda: localize.main(sl / "map", sl / "query", pairs, loc, sensors=["cam1"]), timings)  # fmt: skip
@@ -110,7 +119,7 @@ def run_world(out, preset, seed, overrides, config, selection_seeds, conf, rando
         ceilings[name] = baselines.oracle_ceiling(gdir, table1.paper_fractions())
         if screen:
             continue
-        n = info["slices"][name]["n_map_points"]
+        n = graph.load_meta(gdir)["n_points"]
         baselines.evaluate_slice(out, sl, name, gdir, ["random"], budgets(n, random_fractions), selection_seeds,
                                  conf, timings)  # fmt: skip
         baselines.evaluate_slice(out, sl, name, gdir, ["ilp-map", "ilp-query"], budgets(n, ilp_fractions),
@@ -172,7 +181,7 @@ def summary_lines(fig):
 
 def main(seeds, preset="dense", config=None, street_length=None, selection_seeds=(0, 1, 2), runs=ROOT / "runs",
          random_fractions=RANDOM_FRACTIONS, ilp_fractions=ILP_FRACTIONS, max_nodes=kcover.MAX_NODES, json_out=None,
-         only=None, screen=False):  # fmt: skip
+         only=None, screen=False, test_map="camera"):  # fmt: skip
     paper = table1.read_paper()
     overrides = {"street_length": street_length} if street_length else None
     conf = kcover.KCoverConfig(solver="cbc", max_nodes=max_nodes)
@@ -180,11 +189,11 @@ def main(seeds, preset="dense", config=None, street_length=None, selection_seeds
     all_records = []
     for seed in seeds:
         tag = "".join([f"-{Path(config).stem}" if config else "", f"-{street_length:g}m" if street_length else "",
-                       f"-{'-'.join(only)}" if only else ""])  # fmt: skip
+                       f"-{'-'.join(only)}" if only else "", "-both" if test_map == "both" else ""])  # fmt: skip
         out = (Path(runs) / f"calibrate-{preset}-{seed}{tag}").absolute()
         out.mkdir(parents=True, exist_ok=True)
         records, info, ceilings = run_world(out, preset, seed, overrides, config, selection_seeds, conf,
-                                            random_fractions, ilp_fractions, only, screen)  # fmt: skip
+                                            random_fractions, ilp_fractions, only, screen, test_map)  # fmt: skip
         world = seed_sweep.world_row(seed, out / "world", info)
         print("\n".join([f"\n## world seed {seed}"] + sum((ceiling_lines(k, v) for k, v in ceilings.items()), [])))
         if screen:
@@ -224,11 +233,17 @@ if __name__ == "__main__":
         "--slices",
         help="write and evaluate only these slices (comma-separated, e.g. slice1): a first look while searching",
     )
+    parser.add_argument(
+        "--test-map",
+        choices=("camera", "both"),
+        default="camera",
+        help="camera (the paper's split): camera 1's map images make the test map; both: the whole map",
+    )
     parser.add_argument("--screen", action="store_true", help="stop after the full-map localization: the ceiling")
     args = parser.parse_args()
     try:
         main(args.seeds, args.preset, args.world_config, args.street_length, args.selection_seeds, args.runs,
              args.random_fractions, args.ilp_fractions, args.ilp_max_nodes, args.json,
-             args.slices.split(",") if args.slices else None, args.screen)  # fmt: skip
+             args.slices.split(",") if args.slices else None, args.screen, args.test_map)  # fmt: skip
     except InputError as e:
         sys.exit(f"calibrate: error: {e}")

@@ -115,3 +115,41 @@ def test_not_a_selection_file(synth_tiny, tmp_path):
     map_dir = synth_tiny / "slice0" / "map"
     result = run_cli("sparsify", "--map", map_dir, "--select", tmp_path / "sel.json", "--out", tmp_path / "o")
     assert result.returncode == 2 and "not a selection file" in result.stderr
+
+
+def test_camera_map_is_that_cameras_images_and_points(synth_tiny, tmp_path):
+    """--sensors cam1: camera 1's records, poses and feature files unchanged, exactly the points
+    its images observe with only their observations; a graph builds on it."""
+    map_dir = synth_tiny / "slice0" / "map"
+    before = snapshot(map_dir)
+    result = run_cli("sparsify", "--map", map_dir, "--sensors", "cam1", "--out", tmp_path / "cam1")
+    assert result.returncode == 0, result.stderr
+    out = tmp_path / "cam1"
+    assert snapshot(map_dir) == before, "the input map was modified"
+    src_obs = kt.observations(map_dir)
+    cam1 = [o for o in src_obs if "/cam1/" in o[2]]
+    assert cam1 and len(cam1) < len(src_obs)  # the world has both cameras
+    assert kt.images(out) == sorted(n for n in kt.images(map_dir) if "/cam1/" in n)
+    ids = np.loadtxt(out / "source_point_ids.txt", dtype=np.int64, ndmin=1)
+    assert np.array_equal(ids, np.unique([p for p, _, _, _ in cam1]))
+    assert np.allclose(kt.points3d(out), kt.points3d(map_dir)[ids])
+    # the same observations, points renumbered: same image, same keypoint index
+    assert sorted((int(ids[p]), n, k) for p, _, n, k in kt.observations(out)) == sorted((p, n, k) for p, _, n, k in cam1)
+    for kind in ("keypoints", "descriptors", "global_features"):
+        for f in (out / "reconstruction" / kind).rglob("*"):
+            if f.is_file() and not f.name.endswith(".txt"):
+                assert "/cam1/" in str(f) and f.read_bytes() == (map_dir / f.relative_to(out)).read_bytes()
+    assert (out / "reconstruction" / "global_features").is_dir()  # the test queries retrieve among them
+    built = run_cli("graph", "--map", out, "--out", tmp_path / "graph")
+    assert built.returncode == 0, built.stderr
+    assert json.loads((tmp_path / "graph" / "meta.json").read_text())["n_points"] == len(ids)
+
+
+def test_camera_map_refuses_an_unknown_camera(synth_tiny, tmp_path):
+    map_dir = synth_tiny / "slice0" / "map"
+    result = run_cli("sparsify", "--map", map_dir, "--sensors", "cam7", "--out", tmp_path / "o")
+    line = result.stderr.strip()
+    assert result.returncode == 2 and "\n" not in line and "records_camera.txt" in line and "cam7" in line, line
+    assert not (tmp_path / "o").exists()
+    both = run_cli("sparsify", "--map", map_dir, "--sensors", "cam1", "--select", "x.json", "--out", tmp_path / "o")
+    assert both.returncode == 2 and not (tmp_path / "o").exists()

@@ -210,8 +210,13 @@ def test_calibrate_runs_the_three_baselines_on_a_world(tmp_path):
     assert not list((tmp_path / "calibrate-tiny-4").glob("**/labels_*.npz"))
     again = calibrate_cli(args)
     assert again.returncode == 0 and "[synth tiny 4] reusing" in again.stdout and "] ..." not in again.stdout
-    # the oracle ceiling: the points with the most test-query inliers, per kpt, over the map's mean
+    # the test map is camera 1's map images (the paper's split), the pairs retrieved among them
     run = tmp_path / "calibrate-tiny-4"
+    test_slice = run / "camera_maps" / "slice0"
+    rows = [r.split(", ") for r in (test_slice / "pairs_query_map.txt").read_text().splitlines() if r[0] != "#"]
+    assert rows and all("/cam1/" in r[1] for r in rows)
+    assert json.loads((run / "graphs" / "slice0" / "meta.json").read_text())["map"] == str(test_slice / "map")
+    # the oracle ceiling: the points with the most test-query inliers, per kpt, over the map's mean
     rows = seed["ceilings"]["slice0"]
     q = np.load(run / "graphs" / "slice0" / "queries_test.npz")
     assert [r[0] for r in rows] == pytest.approx([3e4 / 2.8e6, 5e4 / 2.8e6, 1e5 / 2.8e6, 2e5 / 2.8e6])
@@ -224,13 +229,15 @@ def test_calibrate_runs_the_three_baselines_on_a_world(tmp_path):
 
 
 def test_calibrate_screen_localizes_and_stops(tmp_path):
-    """--screen writes the world and localizes the test queries, then only reports the ceiling."""
-    args = ["--seeds", "5", "--preset", "tiny", "--screen", "--runs", str(tmp_path), "--json", str(tmp_path / "s.json")]
+    """--screen writes the world and localizes the test queries, then only reports the ceiling
+    (here on the whole map: --test-map both)."""
+    args = ["--seeds", "5", "--preset", "tiny", "--screen", "--test-map", "both", "--runs", str(tmp_path), "--json",
+            str(tmp_path / "s.json")]  # fmt: skip
     result = calibrate_cli(args)
     assert result.returncode == 0, result.stderr[-3000:]
     assert "oracle ceiling slice0: 1.07% of the kpts" in result.stdout and "mean absolute error" not in result.stdout
-    run = tmp_path / "calibrate-tiny-5"
-    assert (run / "graphs" / "slice0" / "queries_test.npz").is_file()
+    run = tmp_path / "calibrate-tiny-5-both"
+    assert (run / "graphs" / "slice0" / "queries_test.npz").is_file() and not (run / "camera_maps").exists()
     assert not (run / "evals").exists() and not (run / "selections").exists()
     assert len(json.loads((tmp_path / "s.json").read_text())["seeds"]["5"]["ceilings"]["slice0"]) == 4
 
