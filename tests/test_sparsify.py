@@ -134,7 +134,8 @@ def test_camera_map_is_that_cameras_images_and_points(synth_tiny, tmp_path):
     assert np.array_equal(ids, np.unique([p for p, _, _, _ in cam1]))
     assert np.allclose(kt.points3d(out), kt.points3d(map_dir)[ids])
     # the same observations, points renumbered: same image, same keypoint index
-    assert sorted((int(ids[p]), n, k) for p, _, n, k in kt.observations(out)) == sorted((p, n, k) for p, _, n, k in cam1)
+    renumbered = sorted((int(ids[p]), n, k) for p, _, n, k in kt.observations(out))
+    assert renumbered == sorted((p, n, k) for p, _, n, k in cam1)
     for kind in ("keypoints", "descriptors", "global_features"):
         for f in (out / "reconstruction" / kind).rglob("*"):
             if f.is_file() and not f.name.endswith(".txt"):
