@@ -115,18 +115,11 @@ def profile(run, slice_name, budgets, methods=("random", "ilp-map", "ilp-query")
     return lines
 
 
-def query_inliers(graph_dir):
-    """Per map point, the number of test queries holding it as an inlier on the full map; and the
-    (query, point) pairs."""
-    q = graph.load_query_arrays(graph_dir, "test")
-    return np.bincount(q["point"], minlength=graph.load_meta(graph_dir)["n_points"]), q
-
-
 def oracle(run, slice_name):
     """Markdown: per class, the share of the points, observations and test-query inliers; then the
     oracle ceiling (``baselines.oracle_ceiling``) at the paper's four shares of the kpts."""
     run = Path(run)
-    m, q = query_inliers(run / "graphs" / slice_name)
+    m, q = baselines.test_query_inliers(run / "graphs" / slice_name)
     lines = [f"test queries {len(q['image_names'])}, inliers per query {len(q['point']) / len(q['image_names']):.1f}"]
     cls = graph_classes(run, slice_name)
     if cls is not None:
@@ -146,22 +139,20 @@ def oracle(run, slice_name):
 
 def registered_recall(queries, min_inliers):
     """Recall at each threshold if a query registered only with at least ``min_inliers`` inliers."""
-    out = {}
-    for key, (t, r) in evaluate.THRESHOLDS.items():
-        ok = [
-            q["localized"] and q["n_inliers"] >= min_inliers and q["position_error_m"] is not None
-            and q["position_error_m"] <= t and q["rotation_error_deg"] <= r
-            for q in queries
-        ]  # fmt: skip
-        out[key] = float(np.mean(ok)) if ok else 0.0
-    return out
+
+    def error(q):
+        ok = q["localized"] and q["n_inliers"] >= min_inliers and q["position_error_m"] is not None
+        return (q["position_error_m"], q["rotation_error_deg"]) if ok else (np.nan, np.nan)
+
+    recall = evaluate.recall({i: error(q) for i, q in enumerate(queries)})
+    return {key: value or 0.0 for key, value in recall.items()}
 
 
 def coverage(run, slice_name, min_inliers=30):
     """Markdown: per evaluated selection, its share of the kpts, the test-query inliers it keeps per
     query (mean; share of queries with >= 5), recall, and recall with ``min_inliers``."""
     run = Path(run)
-    m, q = query_inliers(run / "graphs" / slice_name)
+    m, q = baselines.test_query_inliers(run / "graphs" / slice_name)
     count = point_geometry(run / "graphs" / slice_name)[0]
     n_q = len(q["image_names"])
     head = ["selection", "kpts", "inliers kept per query", "queries keeping >= 5", "recall (0.25 m, 2°)",

@@ -15,6 +15,7 @@ import shutil
 import time
 from pathlib import Path
 
+import kapture.io.csv as kcsv
 import numpy as np
 
 from dglmapsparse import evaluate, graph, kcover, labels, localize, pairs, select_points, sparsify
@@ -82,8 +83,8 @@ def camera_slice(slice_dir, out, camera, topk=None):
             rows = pairs.retrieve(tmp / "query", tmp / "map", topk)
         else:
             names = set(json.loads((tmp / "map" / sparsify.CAMERA_MAP).read_text())["images"])
-            rows = [r.split(", ") for r in (slice_dir / "pairs_query_map.txt").read_text().splitlines()
-                    if not r.startswith("#") and r.split(", ")[1] in names]  # fmt: skip
+            with open(slice_dir / "pairs_query_map.txt") as f:
+                rows = [row for row in kcsv.table_from_file(f) if row[1] in names]
         pairs.write_table(tmp / "pairs_query_map.txt", rows)
     return out
 
@@ -308,15 +309,20 @@ def run(out, world, slices, methods, budgets, seeds, conf=None, timings=None, va
     return timings
 
 
+def test_query_inliers(gdir):
+    """Per point of the graph at ``gdir``, how many test queries hold it as an inlier on the full
+    map; and the test queries' arrays (``queries_test.npz``)."""
+    q = graph.load_query_arrays(gdir, "test")
+    return np.bincount(q["point"], minlength=graph.load_meta(gdir)["n_points"]), q
+
+
 def oracle_ceiling(gdir, fractions):
     # ILP(query) below K points per query keeps the points with the most test-query inliers; Random
     # keeps the mean: their ratio bounds what knowing the test queries buys (issue 36)
     """[(share of the kpts, points, top points' test-query inliers per kpt / the map's, test-query
     inliers they keep per query)]: the points with the most test-query inliers first (ties by id)."""
-    g, meta = graph.load_graph(gdir)
-    count = np.bincount(g.edges(etype=graph.VISIBILITY)[1].numpy(), minlength=meta["n_points"])
-    q = graph.load_query_arrays(gdir, "test")
-    m = np.bincount(q["point"], minlength=meta["n_points"])
+    count = graph.load_graph(gdir)[0].nodes["point"].data["n_obs"].numpy()
+    m, q = test_query_inliers(gdir)
     order = np.lexsort((np.arange(len(m)), -m))
     kpts = np.cumsum(count[order])
     mean = m.sum() / max(count.sum(), 1)

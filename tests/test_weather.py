@@ -262,3 +262,16 @@ def test_the_calibration_configs_are_worlds(config):
     """Every config the search tried (docs/synthetic-world.md) still makes a dense world."""
     conf = synth.world_config("dense", {"street_length": 35.0}, config)
     assert len(conf.weather.change) == len(conf.query_seasons)
+
+
+def test_camera_slice_keeps_the_pairs_of_a_world_paired_by_poses(synth_tiny, tmp_path):
+    """Without a top-k (a world paired by true poses) the camera slice keeps the slice's own pairs
+    that name camera 1's map images, scores and all, and links the slice's queries."""
+    sys.path.insert(0, str(ROOT / "experiments"))
+    import baselines
+
+    out = baselines.camera_slice(synth_tiny / "slice0", tmp_path / "c1", "cam1")
+    rows = [r for r in (synth_tiny / "slice0" / "pairs_query_map.txt").read_text().splitlines() if r[0] != "#"]
+    kept = [r for r in (out / "pairs_query_map.txt").read_text().splitlines() if r[0] != "#"]
+    assert kept and kept == [r for r in rows if "/cam1/" in r.split(", ")[1]] and len(kept) < len(rows)
+    assert (out / "query").resolve() == (synth_tiny / "slice0" / "query").resolve()
