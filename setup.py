@@ -33,6 +33,6 @@ setup(
         "pyyaml",
         "dask[distributed]",  # run_experiment.py --jobs / --scheduler: the per-slice stages on a Dask cluster
     ],
-    extras_require={"test": ["pytest", "hypothesis==6.151.9"]},  # tests/test_fuzz.py
+    extras_require={"test": ["pytest", "pytest-xdist", "hypothesis==6.151.9"]},  # xdist: both cores; hypothesis: test_fuzz.py
     entry_points={"console_scripts": ["dglmapsparse=dglmapsparse.cli:main"]},
 )

@@ -12,6 +12,7 @@ output or temporary folder left behind by a failure, never a modified input.
 
 import json
 import shutil
+import sys
 import tempfile
 import time
 from collections import Counter
@@ -22,16 +23,19 @@ import kapture
 import kapture.io.csv as kcsv
 import numpy as np
 import pytest
-from conftest import snapshot
+from conftest import ROOT, snapshot
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from test_bad_input import run_in_process  # stderr as a user sees it: printed, warned and logged lines
 
 from dglmapsparse import graph, sparsify, synth
 
-# 8 map images (2 sessions x 2 cameras x 2 frames), 4 queries, about 300 points: graph takes
-# 15 ms on it (60 ms the first time), the three commands together well under 0.1 s
-SMALL_WORLD = {"street_length": 8.0, "map_seasons": ["summer", "late_summer"], "query_seasons": ["autumn"]}
+sys.path.insert(0, str(ROOT / "experiments"))
+import bench_fuzz_world  # noqa: E402
+
+# 8 map images (2 sessions x 2 cameras x 2 frames), 4 queries, about 300 points: the benchmark's
+# world, so that its times are this test's (docs/measurements.md)
+SMALL_WORLD = bench_fuzz_world.SMALL_WORLD
 # 140 s here on one core (taskset -c 0): 75 ms per example (the copy, the three commands, the checks)
 MAX_EXAMPLES = 1800
 
@@ -184,12 +188,11 @@ def small_world(tmp_path_factory):
     return slice0
 
 
-def test_graph_on_the_small_world_is_quick(small_world, tmp_path):
-    """The world is small enough for the fuzz's examples: graph takes well under a second."""
-    run_command("graph", ["--map", small_world / "map", "--out", tmp_path / "warm"])  # imports, first calls
-    t0 = time.perf_counter()
+def test_graph_on_the_small_world(small_world, tmp_path):
+    """The fuzz's world: 8 map images and a few hundred points (its commands' times are measured by
+    experiments/bench_fuzz_world.py on the same world, not asserted here)."""
     rc, lines = run_command("graph", ["--map", small_world / "map", "--out", tmp_path / "g"])
-    assert rc == 0 and time.perf_counter() - t0 < 0.5, lines
+    assert rc == 0, lines
     g, _ = graph.load_graph(tmp_path / "g")
     assert g.num_nodes("image") == 8 and 200 <= g.num_nodes("point") <= 500
 
