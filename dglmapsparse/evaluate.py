@@ -20,6 +20,7 @@ import re
 import shutil
 import sys
 from pathlib import Path
+from types import SimpleNamespace
 
 import kapture
 import numpy as np
@@ -65,6 +66,29 @@ def recall(errors):
             key: float(np.mean((err[:, 0] <= t) & (err[:, 1] <= r))) if len(err) else None
             for key, (t, r) in THRESHOLDS.items()
         }
+
+
+def localized_recall(localized_dir, query_dir, sensors=None):
+    """Recall of the poses a ``localize`` run wrote (its kapture at ``localized_dir``) against the
+    ground truth of ``query_dir``'s queries of ``sensors`` (all by default), with no second
+    localization; an unlocalized query fails. None without ground truth."""
+    import kapture.io.csv as kcsv
+
+    def read(folder):
+        sensors_dir = Path(folder) / "sensors"
+        records = kcsv.records_camera_from_file(str(sensors_dir / "records_camera.txt"))
+        poses = sensors_dir / "trajectories.txt"
+        return records, kcsv.trajectories_from_file(str(poses)) if poses.is_file() else kapture.Trajectories()
+
+    records, truth = read(query_dir)
+    names = [n for _, s, n in kapture.flatten(records) if sensors is None or s in sensors]
+    q = SimpleNamespace(kd=kapture.Kapture(records_camera=records, trajectories=truth), names=names)
+    gt_names = ground_truth_names(q)
+    if not gt_names:
+        return None
+    done_records, done = read(localized_dir)
+    poses = {n: done[ts, s] for ts, s, n in kapture.flatten(done_records) if (ts, s) in done}
+    return recall(pose_errors(SimpleNamespace(poses=poses), q, gt_names))
 
 
 def _kapture_evaluate(localized, query, names, out, log):

@@ -29,8 +29,8 @@ points holding the most of them (what ILP(query) may select, knowing the test qu
 the full map), over the map's mean (what Random keeps), at the paper's four shares of the kpts.
 It bounds ILP(query)'s advantage over Random. On the paper's rows ILP(query) reaches, at 3 and
 5 x 10^4 kpts, what Random reaches at 2.1 and 2.6 times the kpts. ``--screen`` stops after the
-test queries' localization on the full map: it writes no sparse map and runs no ILP, a first look
-at a config in minutes.
+test queries' localization on the full map (printing its recall and the ceiling): it writes no
+sparse map and runs no ILP, a first look at a config in minutes.
 
 May import: dglmapsparse, baselines, probe_world, run_experiment, seed_sweep, table1.
 """
@@ -95,13 +95,13 @@ def write_world(world, preset, seed, overrides, config, only=None):
 def run_world(out, preset, seed, overrides, config, selection_seeds, conf, random_fractions, ilp_fractions,
               only=None, screen=False, test_map="camera"):  # fmt: skip
     """Write one world (or its slices ``only``) and evaluate the three baselines on its test
-    slices (with ``screen``, only localize the test queries); returns the records, world.json and
-    each test slice's oracle ceiling."""
+    slices (with ``screen``, only localize the test queries); returns the records, world.json, and
+    each test slice's oracle ceiling and full-map recall (of that localization)."""
     world = out / "world"
     stage(f"synth {preset} {seed}", world, lambda: write_world(world, preset, seed, overrides, config, only), {})
     synth.check_same_world(world, preset, seed, config, overrides)
     info = json.loads((world / "world.json").read_text())
-    timings, ceilings = {}, {}
+    timings, ceilings, full = {}, {}, {}
     for name in [s for s in test_slices(world) if not only or s in only]:
         sl, loc, gdir = world / name, out / "localized" / name / "test", out / "graphs" / name
         if test_map == "camera":  # the paper's: camera 1's map images make the test map
@@ -117,6 +117,7 @@ def run_world(out, preset, seed, overrides, config, selection_seeds, conf, rando
         stage(f"graph {name}", gdir, lambda: graph.main(sl / "map", gdir, {"test": loc}, splits=["cam1=test"]),
               timings)  # fmt: skip
         ceilings[name] = baselines.oracle_ceiling(gdir, table1.paper_fractions())
+        full[name] = evaluate.localized_recall(loc, sl / "query", ["cam1"])
         if screen:
             continue
         n = graph.load_meta(gdir)["n_points"]
@@ -124,7 +125,7 @@ def run_world(out, preset, seed, overrides, config, selection_seeds, conf, rando
                                  conf, timings)  # fmt: skip
         baselines.evaluate_slice(out, sl, name, gdir, ["ilp-map", "ilp-query"], budgets(n, ilp_fractions),
                                  selection_seeds, conf, timings)  # fmt: skip
-    return ([] if screen else baselines.collect(out)), info, ceilings
+    return ([] if screen else baselines.collect(out)), info, ceilings, full
 
 
 def cells(records):
@@ -192,19 +193,21 @@ def main(seeds, preset="dense", config=None, street_length=None, selection_seeds
                        f"-{'-'.join(only)}" if only else "", "-both" if test_map == "both" else ""])  # fmt: skip
         out = (Path(runs) / f"calibrate-{preset}-{seed}{tag}").absolute()
         out.mkdir(parents=True, exist_ok=True)
-        records, info, ceilings = run_world(out, preset, seed, overrides, config, selection_seeds, conf,
-                                            random_fractions, ilp_fractions, only, screen, test_map)  # fmt: skip
+        records, info, ceilings, full = run_world(out, preset, seed, overrides, config, selection_seeds, conf,
+                                                  random_fractions, ilp_fractions, only, screen, test_map)  # fmt: skip
         world = seed_sweep.world_row(seed, out / "world", info)
-        print("\n".join([f"\n## world seed {seed}"] + sum((ceiling_lines(k, v) for k, v in ceilings.items()), [])))
+        full_lines = [f"full map {k}: " + " / ".join(f"{v[t]:.3f}" for t in KEYS) for k, v in full.items() if v]
+        print("\n".join([f"\n## world seed {seed}", *full_lines]
+                        + sum((ceiling_lines(k, v) for k, v in ceilings.items()), [])))  # fmt: skip
         if screen:
             print("\n".join(seed_sweep.world_table([world])), flush=True)
-            report["seeds"][seed] = dict(world=world, ceilings=ceilings)
+            report["seeds"][seed] = dict(world=world, ceilings=ceilings, full_map=full)
             continue
         at, measured = cells(records)
         fig = compare(measured, paper)
         print("\n".join(table(at, measured, paper) + summary_lines(fig)))
         print("\n".join(seed_sweep.world_table([world])), flush=True)
-        report["seeds"][seed] = dict(at=at, cells=measured, figures=fig, world=world, ceilings=ceilings)
+        report["seeds"][seed] = dict(at=at, cells=measured, figures=fig, world=world, ceilings=ceilings, full_map=full)
         all_records += [dict(r, slice=f"{seed}/{r['slice']}") for r in records]
     if len(seeds) > 1 and not screen:
         at, measured = cells(all_records)

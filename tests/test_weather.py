@@ -10,7 +10,7 @@ import pytest
 from conftest import ROOT, run_cli
 from scipy.spatial import cKDTree
 
-from dglmapsparse import synth
+from dglmapsparse import evaluate, synth
 
 sys.path.insert(0, str(ROOT / "experiments"))
 
@@ -208,6 +208,10 @@ def test_calibrate_runs_the_three_baselines_on_a_world(tmp_path):
     assert np.array(seed["cells"]["random"]).shape == (4, 3) and seed["world"]["map_kpts_per_image"] > 0
     assert not (tmp_path / "calibrate-tiny-4" / "localized" / "slice0" / "train").exists()  # test queries only
     assert not list((tmp_path / "calibrate-tiny-4").glob("**/labels_*.npz"))
+    # the full-map recall read from the test queries' localization is the full map's evaluation
+    full = json.loads((tmp_path / "calibrate-tiny-4" / "evals" / "slice0" / "full" / "results.json").read_text())
+    assert seed["full_map"]["slice0"] == full["recall"]
+    assert "full map slice0: " + " / ".join(f"{v:.3f}" for v in full["recall"].values()) in result.stdout
     again = calibrate_cli(args)
     assert again.returncode == 0 and "[synth tiny 4] reusing" in again.stdout and "] ..." not in again.stdout
     # the test map is camera 1's map images (the paper's split), the pairs retrieved among them
@@ -239,7 +243,9 @@ def test_calibrate_screen_localizes_and_stops(tmp_path):
     run = tmp_path / "calibrate-tiny-5-both"
     assert (run / "graphs" / "slice0" / "queries_test.npz").is_file() and not (run / "camera_maps").exists()
     assert not (run / "evals").exists() and not (run / "selections").exists()
-    assert len(json.loads((tmp_path / "s.json").read_text())["seeds"]["5"]["ceilings"]["slice0"]) == 4
+    screened = json.loads((tmp_path / "s.json").read_text())["seeds"]["5"]
+    assert len(screened["ceilings"]["slice0"]) == 4 and set(screened["full_map"]["slice0"]) == set(evaluate.THRESHOLDS)
+    assert "full map slice0: " in result.stdout
 
 
 def test_registration_minimum_rescoring():
