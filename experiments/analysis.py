@@ -32,21 +32,24 @@ import table1
 from dglmapsparse import evaluate, graph, select_points, sparsify, synth
 
 
-def map_classes(world, slice_name, map_dir=None):
-    """Hidden class of every map point of a slice (of ``map_dir``'s points, when that is a map made
-    from the slice's, e.g. camera 1's: its ``source_point_ids.txt``), or None without a truth file."""
+def map_classes(world, slice_name, map_dir=None, field="cls"):
+    """Hidden class (or another per-point ``field`` of the truth file, e.g. "saliency") of every map
+    point of a slice (of ``map_dir``'s points, when that is a map made from the slice's, e.g. camera
+    1's: its ``source_point_ids.txt``), or None without a truth file."""
     truth = Path(world) / slice_name / "truth" / "world.npz"
     if not truth.is_file():
         return None
     with np.load(truth) as z:
-        cls = z["cls"][z["map_point_world_id"]]
+        cls = z[field][z["map_point_world_id"]]
     ids = Path(map_dir) / "source_point_ids.txt" if map_dir else None
     return cls[np.loadtxt(ids, dtype=np.int64, ndmin=1)] if ids and ids.is_file() else cls
 
 
-def graph_classes(run, slice_name):
-    """Hidden class of every point of the slice's graph in a run folder (whichever map it was built on)."""
-    return map_classes(Path(run) / "world", slice_name, graph.load_meta(Path(run) / "graphs" / slice_name)["map"])
+def graph_classes(run, slice_name, field="cls"):
+    """Hidden class (or ``field``) of every point of the slice's graph in a run folder (whichever
+    map it was built on)."""
+    meta = graph.load_meta(Path(run) / "graphs" / slice_name)
+    return map_classes(Path(run) / "world", slice_name, meta["map"], field)
 
 
 def class_mix(out, world, slice_name, budgets, methods, seed):
@@ -130,6 +133,19 @@ def oracle(run, slice_name):
             lines.append(
                 f"| {name} | {s.mean():.2f} | {count[s].sum() / count.sum():.2f} | {m[s].sum() / m.sum():.2f} |"
             )
+        # what ILP(query) exploits: a faint point is seldom detected by a query and by the map images
+        # it is paired with at once, so its inliers grow faster than its kpts with its saliency
+        facade, saliency = cls == synth.FACADE, graph_classes(run, slice_name, "saliency")
+        edges = np.quantile(saliency[facade], [0.25, 0.5, 0.75])
+        quartile = np.digitize(saliency, edges)
+        lines += [
+            "",
+            "| facade points, saliency quartile | saliency up to | test-query inliers per kpt |",
+            "|---|---|---|",
+        ]
+        for k, top in enumerate([*edges, saliency[facade].max()]):
+            s = facade & (quartile == k)
+            lines.append(f"| {k + 1} | {top:.2f} | {m[s].sum() / max(count[s].sum(), 1):.3f} |")
     lines += ["", "| share of kpts | points | top points' inliers per kpt / the map's | inliers kept per query |"]
     lines += ["|---|---|---|---|"]
     for f, n, ratio, per_query in baselines.oracle_ceiling(run / "graphs" / slice_name, table1.paper_fractions()):

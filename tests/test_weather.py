@@ -230,6 +230,9 @@ def test_calibrate_runs_the_three_baselines_on_a_world(tmp_path):
                                "--oracle"], capture_output=True, text=True)  # fmt: skip
     assert analysis.returncode == 0, analysis.stderr[-2000:]
     assert "| facade |" in analysis.stdout and "| ilp-query-" in analysis.stdout
+    table = analysis.stdout.split("| facade points, saliency quartile |")[1].split("\n\n")[0].splitlines()[2:]
+    tops = [float(row.split("|")[2]) for row in table]
+    assert len(tops) == 4 and tops == sorted(tops)  # four quartiles of the facades' saliency
 
 
 def test_calibrate_screen_localizes_and_stops(tmp_path):
