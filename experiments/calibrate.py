@@ -5,6 +5,7 @@
                                     [--random-fractions ...] [--ilp-fractions ...]
                                     [--ilp-max-nodes 1000] [--slices slice1] [--json FILE] [--runs DIR]
                                     [--test-map camera|both] [--screen]
+    python experiments/calibrate.py --combine RUN [RUN ...] [--json FILE]
 
 For each world seed it writes the world (``synth``, the preset with ``--world-config`` and, for a
 quicker search, a shorter street: fewer images per slice at the same density per image), and on
@@ -22,7 +23,8 @@ It prints the 36 cells (4 Table-1 sizes, the paper's fractions of the full map, 
 cell, whether ILP(query) > ILP(map) > Random in every (size, threshold) cell, the two ratios at
 the smallest size, (0.25 m, 2°), against the paper's, and the world's map-side statistics
 (keypoints per map image, observations per point, the descriptor probe). ``--json FILE`` also
-writes them. Every finished stage is reused (``runs/calibrate-...``).
+writes them. Every finished stage is reused (``runs/calibrate-...``). ``--combine`` reports finished
+run folders together (one per test slice, say, run as parallel processes with ``--slices``).
 
 It also prints, per test slice, the *oracle ceiling*: the test-query inliers per kept keypoint of the
 points holding the most of them (what ILP(query) may select, knowing the test queries' inliers on
@@ -220,9 +222,28 @@ def main(seeds, preset="dense", config=None, street_length=None, selection_seeds
     return report
 
 
+def combine(runs, json_out=None):
+    """The cells, figures and goals of finished run folders' records together: e.g. one run per
+    test slice (``--slices``), run as parallel processes."""
+    paper, records = table1.read_paper(), []
+    for run in map(Path, runs):
+        path = run / "results.json"
+        if not path.is_file():
+            raise InputError(path, "missing: not a finished calibrate.py run folder")
+        records += [dict(r, slice=f"{run.name}/{r['slice']}") for r in json.loads(path.read_text())]
+    at, measured = cells(records)
+    fig = compare(measured, paper)
+    print("\n".join([f"## {len(runs)} run folder(s) together"] + table(at, measured, paper) + summary_lines(fig)))
+    report = dict(runs=[str(r) for r in runs], at=at, cells=measured, figures=fig)
+    if json_out:
+        Path(json_out).write_text(to_json(report, indent=1) + "\n")
+    return report
+
+
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--seeds", type=int_list, required=True, help="world seeds")
+    parser.add_argument("--seeds", type=int_list, help="world seeds")
+    parser.add_argument("--combine", nargs="+", type=Path, metavar="RUN", help="only report these run folders together")
     parser.add_argument("--preset", default="dense", choices=sorted(synth.PRESETS))
     parser.add_argument("--world-config", help="JSON overrides of the world (see dglmapsparse synth --config)")
     parser.add_argument("--street-length", type=float, help="m per slice: a smaller world of the same density")
@@ -244,7 +265,12 @@ if __name__ == "__main__":
     )
     parser.add_argument("--screen", action="store_true", help="stop after the full-map localization: the ceiling")
     args = parser.parse_args()
+    if not args.seeds and not args.combine:
+        parser.error("give --seeds, or --combine RUN [RUN ...]")
     try:
+        if args.combine:
+            combine(args.combine, args.json)
+            sys.exit(0)
         main(args.seeds, args.preset, args.world_config, args.street_length, args.selection_seeds, args.runs,
              args.random_fractions, args.ilp_fractions, args.ilp_max_nodes, args.json,
              args.slices.split(",") if args.slices else None, args.screen, args.test_map)  # fmt: skip

@@ -212,6 +212,15 @@ def test_calibrate_runs_the_three_baselines_on_a_world(tmp_path):
     full = json.loads((tmp_path / "calibrate-tiny-4" / "evals" / "slice0" / "full" / "results.json").read_text())
     assert seed["full_map"]["slice0"] == full["recall"]
     assert "full map slice0: " + " / ".join(f"{v:.3f}" for v in full["recall"].values()) in result.stdout
+    # --combine reports finished run folders together: for one run, its own figures
+    together = calibrate_cli(["--combine", str(tmp_path / "calibrate-tiny-4")])
+    assert together.returncode == 0, together.stderr[-3000:]
+    line = next(x for x in result.stdout.splitlines() if x.startswith("mean absolute error"))
+    assert line in together.stdout and "## 1 run folder(s) together" in together.stdout
+    missing = calibrate_cli(["--combine", str(tmp_path / "nothing")])
+    assert missing.returncode != 0 and missing.stderr.strip().endswith(
+        f"{tmp_path / 'nothing' / 'results.json'}: missing: not a finished calibrate.py run folder"
+    )
     again = calibrate_cli(args)
     assert again.returncode == 0 and "[synth tiny 4] reusing" in again.stdout and "] ..." not in again.stdout
     # the test map is camera 1's map images (the paper's split), the pairs retrieved among them
