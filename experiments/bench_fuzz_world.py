@@ -18,6 +18,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import kapture.io.csv as kcsv
 import numpy as np
 
 from dglmapsparse import cli, sparsify, synth
@@ -28,8 +29,7 @@ SMALL_WORLD = {"street_length": 8.0, "map_seasons": ["summer", "late_summer"], "
 
 def commands(slice_dir, work):
     map_dir = slice_dir / "map"
-    n_points = sum(1 for line in (map_dir / "reconstruction" / "points3d.txt").read_text().splitlines()
-                   if line and not line.startswith("#"))  # fmt: skip
+    n_points = len(kcsv.points3d_from_file(str(map_dir / "reconstruction" / "points3d.txt")))
     chosen = np.sort(np.random.default_rng(0).choice(n_points, n_points // 2, replace=False))
     selection = sparsify.write_selection(work / "selection.json", sparsify.Selection(chosen, "random", len(chosen), 0))
     return {

@@ -212,14 +212,18 @@ def main(seeds, preset="dense", config=None, street_length=None, selection_seeds
         report["seeds"][seed] = dict(at=at, cells=measured, figures=fig, world=world, ceilings=ceilings, full_map=full)
         all_records += [dict(r, slice=f"{seed}/{r['slice']}") for r in records]
     if len(seeds) > 1 and not screen:
-        at, measured = cells(all_records)
-        fig = compare(measured, paper)
-        print("\n".join([f"\n## seeds {','.join(map(str, seeds))} together"] + table(at, measured, paper)
-                        + summary_lines(fig)))  # fmt: skip
-        report["together"] = dict(at=at, cells=measured, figures=fig)
+        report["together"] = together(all_records, f"\n## seeds {','.join(map(str, seeds))} together", paper)
     if json_out:
         Path(json_out).write_text(to_json(report, indent=1) + "\n")
     return report
+
+
+def together(records, title, paper):
+    """Print the cells and figures of ``records`` (several slices, seeds or runs) under ``title``."""
+    at, measured = cells(records)
+    fig = compare(measured, paper)
+    print("\n".join([title] + table(at, measured, paper) + summary_lines(fig)))
+    return dict(at=at, cells=measured, figures=fig)
 
 
 def combine(runs, json_out=None):
@@ -231,10 +235,7 @@ def combine(runs, json_out=None):
         if not path.is_file():
             raise InputError(path, "missing: not a finished calibrate.py run folder")
         records += [dict(r, slice=f"{run.name}/{r['slice']}") for r in json.loads(path.read_text())]
-    at, measured = cells(records)
-    fig = compare(measured, paper)
-    print("\n".join([f"## {len(runs)} run folder(s) together"] + table(at, measured, paper) + summary_lines(fig)))
-    report = dict(runs=[str(r) for r in runs], at=at, cells=measured, figures=fig)
+    report = dict(runs=[str(r) for r in runs], **together(records, f"## {len(runs)} run folder(s) together", paper))
     if json_out:
         Path(json_out).write_text(to_json(report, indent=1) + "\n")
     return report
