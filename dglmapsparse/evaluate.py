@@ -68,6 +68,19 @@ def recall(errors):
         }
 
 
+def registered_recall(queries, min_inliers):
+    """Recall at each threshold of an evaluation's per-query records (``results.json``'s
+    ``queries``) had a query registered only with at least ``min_inliers`` RANSAC inliers, as
+    COLMAP's ``image_registrator`` requires (``Mapper.abs_pose_min_num_inliers``: 30 by default,
+    4 in kapture-localization's config 2), with no second localization."""
+
+    def error(q):
+        ok = q["localized"] and q["n_inliers"] >= min_inliers and q["position_error_m"] is not None
+        return (q["position_error_m"], q["rotation_error_deg"]) if ok else (np.nan, np.nan)
+
+    return {key: value or 0.0 for key, value in recall({i: error(q) for i, q in enumerate(queries)}).items()}
+
+
 def localized_recall(localized_dir, query_dir, sensors=None):
     """Recall of the poses a ``localize`` run wrote (its kapture at ``localized_dir``) against the
     ground truth of ``query_dir``'s queries of ``sensors`` (all by default), with no second

@@ -153,17 +153,6 @@ def oracle(run, slice_name):
     return lines
 
 
-def registered_recall(queries, min_inliers):
-    """Recall at each threshold if a query registered only with at least ``min_inliers`` inliers."""
-
-    def error(q):
-        ok = q["localized"] and q["n_inliers"] >= min_inliers and q["position_error_m"] is not None
-        return (q["position_error_m"], q["rotation_error_deg"]) if ok else (np.nan, np.nan)
-
-    recall = evaluate.recall({i: error(q) for i, q in enumerate(queries)})
-    return {key: value or 0.0 for key, value in recall.items()}
-
-
 def coverage(run, slice_name, min_inliers=30):
     """Markdown: per evaluated selection, its share of the kpts, the test-query inliers it keeps per
     query (mean; share of queries with >= 5), recall, and recall with ``min_inliers``."""
@@ -182,7 +171,7 @@ def coverage(run, slice_name, min_inliers=30):
         kept[np.array(sparsify.read_selection(sel).points, dtype=np.int64)] = True
         per_query = np.bincount(q["image"][kept[q["point"]]], minlength=n_q)
         r = json.loads(res.read_text())
-        strict = registered_recall(r["queries"], min_inliers)["0.25m_2deg"]
+        strict = evaluate.registered_recall(r["queries"], min_inliers)["0.25m_2deg"]
         row = [res.parent.name, f"{count[kept].sum() / count.sum():.2%}", f"{per_query.mean():.1f}"]
         row += [f"{(per_query >= 5).mean():.2f}", f"{r['recall']['0.25m_2deg']:.3f}", f"{strict:.3f}"]
         lines.append("| " + " | ".join(row) + " |")

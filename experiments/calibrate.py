@@ -5,7 +5,7 @@
                                     [--random-fractions ...] [--ilp-fractions ...]
                                     [--ilp-max-nodes 1000] [--slices slice1] [--json FILE] [--runs DIR]
                                     [--test-map camera|both] [--screen]
-    python experiments/calibrate.py --combine RUN [RUN ...] [--json FILE]
+    python experiments/calibrate.py --combine RUN [RUN ...] [--min-inliers N] [--json FILE]
 
 For each world seed it writes the world (``synth``, the preset with ``--world-config`` and, for a
 quicker search, a shorter street: fewer images per slice at the same density per image), and on
@@ -24,7 +24,8 @@ cell, whether ILP(query) > ILP(map) > Random in every (size, threshold) cell, th
 the smallest size, (0.25 m, 2°), against the paper's, and the world's map-side statistics
 (keypoints per map image, observations per point, the descriptor probe). ``--json FILE`` also
 writes them. Every finished stage is reused (``runs/calibrate-...``). ``--combine`` reports finished
-run folders together (one per test slice, say, run as parallel processes with ``--slices``).
+run folders together (one per test slice, say, run as parallel processes with ``--slices``);
+``--min-inliers N`` rescores them as if registration needed N RANSAC inliers.
 
 It also prints, per test slice, the *oracle ceiling*: the test-query inliers per kept keypoint of the
 points holding the most of them (what ILP(query) may select, knowing the test queries' inliers on
@@ -226,16 +227,31 @@ def together(records, title, paper):
     return dict(at=at, cells=measured, figures=fig)
 
 
-def combine(runs, json_out=None):
+def rescored(record, min_inliers):
+    """``record`` with its recall as if a query registered only with ``min_inliers`` inliers (read
+    from its evaluation's per-query results, so nothing is localized again)."""
+    path = Path(record["eval"]) / "results.json"
+    if not path.is_file():
+        raise InputError(path, "missing: the evaluation this record came from")
+    return dict(record, recall=evaluate.registered_recall(json.loads(path.read_text())["queries"], min_inliers))
+
+
+def combine(runs, json_out=None, min_inliers=None):
     """The cells, figures and goals of finished run folders' records together: e.g. one run per
-    test slice (``--slices``), run as parallel processes."""
+    test slice (``--slices``), run as parallel processes. With ``min_inliers``, every recall is
+    rescored as if registration needed that many inliers (COLMAP's image_registrator's rule)."""
     paper, records = table1.read_paper(), []
     for run in map(Path, runs):
         path = run / "results.json"
         if not path.is_file():
             raise InputError(path, "missing: not a finished calibrate.py run folder")
         records += [dict(r, slice=f"{run.name}/{r['slice']}") for r in json.loads(path.read_text())]
-    report = dict(runs=[str(r) for r in runs], **together(records, f"## {len(runs)} run folder(s) together", paper))
+    if min_inliers is not None:
+        records = [rescored(r, min_inliers) for r in records]
+    title = f"## {len(runs)} run folder(s) together" + (
+        f", registration with >= {min_inliers} inliers" if min_inliers else ""
+    )
+    report = dict(runs=[str(r) for r in runs], min_inliers=min_inliers, **together(records, title, paper))
     if json_out:
         Path(json_out).write_text(to_json(report, indent=1) + "\n")
     return report
@@ -245,6 +261,9 @@ if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--seeds", type=int_list, help="world seeds")
     parser.add_argument("--combine", nargs="+", type=Path, metavar="RUN", help="only report these run folders together")
+    parser.add_argument(
+        "--min-inliers", type=int, help="with --combine: rescore as if registration needed this many inliers"
+    )
     parser.add_argument("--preset", default="dense", choices=sorted(synth.PRESETS))
     parser.add_argument("--world-config", help="JSON overrides of the world (see dglmapsparse synth --config)")
     parser.add_argument("--street-length", type=float, help="m per slice: a smaller world of the same density")
@@ -270,7 +289,7 @@ if __name__ == "__main__":
         parser.error("give --seeds, or --combine RUN [RUN ...]")
     try:
         if args.combine:
-            combine(args.combine, args.json)
+            combine(args.combine, args.json, args.min_inliers)
             sys.exit(0)
         main(args.seeds, args.preset, args.world_config, args.street_length, args.selection_seeds, args.runs,
              args.random_fractions, args.ilp_fractions, args.ilp_max_nodes, args.json,

@@ -217,6 +217,16 @@ def test_calibrate_runs_the_three_baselines_on_a_world(tmp_path):
     assert together.returncode == 0, together.stderr[-3000:]
     line = next(x for x in result.stdout.splitlines() if x.startswith("mean absolute error"))
     assert line in together.stdout and "## 1 run folder(s) together" in together.stdout
+    # --min-inliers rescores from the per-query inlier counts: 0 changes nothing, more than any
+    # query had leaves every recall 0
+    inliers = max(q["n_inliers"] for q in full["queries"])
+    same = calibrate_cli(["--combine", str(tmp_path / "calibrate-tiny-4"), "--min-inliers", "0"])
+    assert same.returncode == 0 and line in same.stdout
+    strict = calibrate_cli(["--combine", str(tmp_path / "calibrate-tiny-4"), "--min-inliers", str(inliers + 1),
+                            "--json", str(tmp_path / "strict.json")])  # fmt: skip
+    assert strict.returncode == 0, strict.stderr[-3000:]
+    cells = json.loads((tmp_path / "strict.json").read_text())["cells"]
+    assert all(v == 0 for row in cells.values() for v in np.ravel(row) if v == v) and line not in strict.stdout
     missing = calibrate_cli(["--combine", str(tmp_path / "nothing")])
     assert missing.returncode != 0 and missing.stderr.strip().endswith(
         f"{tmp_path / 'nothing' / 'results.json'}: missing: not a finished calibrate.py run folder"
@@ -261,18 +271,15 @@ def test_calibrate_screen_localizes_and_stops(tmp_path):
 
 
 def test_registration_minimum_rescoring():
-    """analysis.registered_recall: a query counts only if it is within the threshold with enough inliers."""
-    sys.path.insert(0, str(ROOT / "experiments"))
-    import analysis
-
+    """evaluate.registered_recall: a query counts only if it is within the threshold with enough inliers."""
     queries = [
         dict(localized=True, n_inliers=40, position_error_m=0.1, rotation_error_deg=1.0),
         dict(localized=True, n_inliers=12, position_error_m=0.1, rotation_error_deg=1.0),
         dict(localized=True, n_inliers=50, position_error_m=3.0, rotation_error_deg=4.0),
         dict(localized=False, n_inliers=0, position_error_m=None, rotation_error_deg=None),
     ]
-    assert analysis.registered_recall(queries, 0) == {"0.25m_2deg": 0.5, "0.5m_5deg": 0.5, "5m_10deg": 0.75}
-    assert analysis.registered_recall(queries, 30) == {"0.25m_2deg": 0.25, "0.5m_5deg": 0.25, "5m_10deg": 0.5}
+    assert evaluate.registered_recall(queries, 0) == {"0.25m_2deg": 0.5, "0.5m_5deg": 0.5, "5m_10deg": 0.75}
+    assert evaluate.registered_recall(queries, 30) == {"0.25m_2deg": 0.25, "0.5m_5deg": 0.25, "5m_10deg": 0.5}
 
 
 @pytest.mark.parametrize("config", sorted((ROOT / "data" / "calibration").glob("*.json")), ids=lambda p: p.stem)
