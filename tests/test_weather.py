@@ -284,9 +284,10 @@ def test_registration_minimum_rescoring():
 
 @pytest.mark.parametrize("config", sorted((ROOT / "data" / "calibration").glob("*.json")), ids=lambda p: p.stem)
 def test_the_calibration_configs_are_worlds(config):
-    """Every config the search tried (docs/synthetic-world.md) still makes a dense world."""
+    """Every config the search tried (docs/synthetic-world.md) still makes a dense world: weather
+    for every query session, or none (Z0: version 3's query side)."""
     conf = synth.world_config("dense", {"street_length": 35.0}, config)
-    assert len(conf.weather.change) == len(conf.query_seasons)
+    assert len(conf.weather.change) in (0, len(conf.query_seasons))
 
 
 def test_camera_slice_keeps_the_pairs_of_a_world_paired_by_poses(synth_tiny, tmp_path):
