@@ -155,13 +155,14 @@ def oracle(run, slice_name):
 
 def coverage(run, slice_name, min_inliers=30):
     """Markdown: per evaluated selection, its share of the kpts, the test-query inliers it keeps per
-    query (mean; share of queries with >= 5), recall, and recall with ``min_inliers``."""
+    query (mean; share of queries with >= 5) and per kept point (how many test queries share a
+    point), recall, and recall with ``min_inliers``."""
     run = Path(run)
     m, q = baselines.test_query_inliers(run / "graphs" / slice_name)
     count = point_geometry(run / "graphs" / slice_name)[0]
     n_q = len(q["image_names"])
-    head = ["selection", "kpts", "inliers kept per query", "queries keeping >= 5", "recall (0.25 m, 2°)",
-            f"with >= {min_inliers} inliers"]  # fmt: skip
+    head = ["selection", "kpts", "inliers kept per query", "queries keeping >= 5", "test queries per kept point",
+            "recall (0.25 m, 2°)", f"with >= {min_inliers} inliers"]  # fmt: skip
     lines = ["| " + " | ".join(head) + " |", "|---" * len(head) + "|"]
     for res in sorted((run / "evals" / slice_name).glob("*/results.json")):
         sel = run / "selections" / slice_name / f"{res.parent.name}.json"
@@ -173,7 +174,8 @@ def coverage(run, slice_name, min_inliers=30):
         r = json.loads(res.read_text())
         strict = evaluate.registered_recall(r["queries"], min_inliers)["0.25m_2deg"]
         row = [res.parent.name, f"{count[kept].sum() / count.sum():.2%}", f"{per_query.mean():.1f}"]
-        row += [f"{(per_query >= 5).mean():.2f}", f"{r['recall']['0.25m_2deg']:.3f}", f"{strict:.3f}"]
+        row += [f"{(per_query >= 5).mean():.2f}", f"{per_query.sum() / kept.sum():.2f}"]
+        row += [f"{r['recall']['0.25m_2deg']:.3f}", f"{strict:.3f}"]
         lines.append("| " + " | ".join(row) + " |")
     return lines
 

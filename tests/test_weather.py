@@ -10,7 +10,7 @@ import pytest
 from conftest import ROOT, run_cli
 from scipy.spatial import cKDTree
 
-from dglmapsparse import evaluate, synth
+from dglmapsparse import evaluate, sparsify, synth
 
 sys.path.insert(0, str(ROOT / "experiments"))
 
@@ -252,6 +252,10 @@ def test_calibrate_runs_the_three_baselines_on_a_world(tmp_path):
     table = analysis.stdout.split("| facade points, saliency quartile |")[1].split("\n\n")[0].splitlines()[2:]
     tops = [float(row.split("|")[2]) for row in table]
     assert len(tops) == 4 and tops == sorted(tops)  # four quartiles of the facades' saliency
+    # test queries per kept point: the test-query inliers on the selection's points over its points
+    row = next(r for r in analysis.stdout.splitlines() if r.startswith("| ilp-query-")).split(" | ")
+    sel = sparsify.read_selection(run / "selections" / "slice0" / f"{row[0][2:]}.json").points
+    assert float(row[4]) == pytest.approx(np.isin(q["point"], sel).sum() / len(sel), abs=0.006)
 
 
 def test_calibrate_screen_localizes_and_stops(tmp_path):
