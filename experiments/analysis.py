@@ -18,18 +18,24 @@ ceiling on ILP(query)'s advantage over Random); per selection, the test-query in
 query; and each selection's recall if a query registered only with at least ``--min-inliers``
 inliers (COLMAP's ``image_registrator`` defaults ask 30, ``kapture_pycolmap_localize.py`` none).
 
+``--recovered TAG`` localizes the test queries once more on selection TAG's sparse map (of a
+``calibrate.py`` run's camera-1 map) and reports, for the queries it localizes within
+(0.25 m, 2°) and for the others, their inliers and how many of them (same query, same point)
+were inliers on the full map: what a sparse map matches that the full map did not.
+
 May import: dglmapsparse, baselines, table1; the world's truth files, as an analysis (never a method's input).
 """
 
 import argparse
 import json
+import tempfile
 from pathlib import Path
 
 import baselines
 import numpy as np
 import table1
 
-from dglmapsparse import evaluate, graph, select_points, sparsify, synth
+from dglmapsparse import evaluate, graph, localize, select_points, sparsify, synth
 
 
 def map_classes(world, slice_name, map_dir=None, field="cls"):
@@ -180,6 +186,31 @@ def coverage(run, slice_name, min_inliers=30):
     return lines
 
 
+def recovered(run, slice_name, tag):
+    """Markdown: the inliers of the test queries on selection ``tag``'s sparse map, split by whether
+    the query is localized within (0.25 m, 2°), and the share of them that were full-map inliers."""
+    run = Path(run)
+    sl = run / "camera_maps" / slice_name
+    full = graph.load_query_arrays(run / "graphs" / slice_name, "test")
+    known = set(zip(np.asarray(full["image_names"])[full["image"]].tolist(), full["point"].tolist()))
+    with tempfile.TemporaryDirectory() as tmp:
+        sparse = Path(tmp) / "map"
+        sparsify.main(sl / "map", run / "selections" / slice_name / f"{tag}.json", sparse)
+        source = np.loadtxt(sparse / "source_point_ids.txt", dtype=np.int64, ndmin=1)
+        loc, _, q = localize.localize(sparse, sl / "query", sl / "pairs_query_map.txt", sensors=[baselines.CAMERAS[1]])
+    t, r = evaluate.THRESHOLDS["0.25m_2deg"]
+    errors = evaluate.pose_errors(loc, q, evaluate.ground_truth_names(q))
+    good = {name for name, (pos, rot) in errors.items() if pos <= t and rot <= r}
+    names = np.asarray(loc.names)[loc.inliers["query"]]
+    was_known = np.array([(n, p) in known for n, p in zip(names.tolist(), source[loc.inliers["point"]].tolist())])
+    lines = [f"| {tag}: test queries | count | inliers per query | of them full-map inliers |", "|---|---|---|---|"]
+    for label, group in (("within (0.25 m, 2°)", good), ("the others", set(loc.names) - good)):
+        mine = np.isin(names, list(group))
+        n = max(len(group), 1)
+        lines.append(f"| {label} | {len(group)} | {mine.sum() / n:.1f} | {was_known[mine].sum() / n:.1f} |")
+    return lines
+
+
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--run", required=True, type=Path, help="a run folder of experiments/run_experiment.py")
@@ -189,10 +220,14 @@ if __name__ == "__main__":
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--oracle", action="store_true", help="what ILP(query) knows (see above)")
     parser.add_argument("--min-inliers", type=int, default=30, help="with --oracle: registration's minimum")
+    parser.add_argument("--recovered", metavar="TAG", help="selection TAG's new matches (see above)")
     args = parser.parse_args()
     slices = args.slices.split(",") if args.slices else sorted(p.name for p in (args.run / "evals").iterdir())
     for name in slices:
         print(f"\n## {args.run.name} {name}\n")
+        if args.recovered:
+            print("\n".join(recovered(args.run, name, args.recovered)))
+            continue
         if args.oracle:
             print("\n".join(oracle(args.run, name) + [""] + coverage(args.run, name, args.min_inliers)))
             continue

@@ -256,6 +256,14 @@ def test_calibrate_runs_the_three_baselines_on_a_world(tmp_path):
     row = next(r for r in analysis.stdout.splitlines() if r.startswith("| ilp-query-")).split(" | ")
     sel = sparsify.read_selection(run / "selections" / "slice0" / f"{row[0][2:]}.json").points
     assert float(row[4]) == pytest.approx(np.isin(q["point"], sel).sum() / len(sel), abs=0.006)
+    # --recovered: every test query in one of the two groups; no more known inliers than inliers;
+    # ILP(query)'s points are full-map inliers of its queries, and they match again
+    rec = subprocess.run([sys.executable, str(ROOT / "experiments" / "analysis.py"), "--run", str(run),
+                          "--recovered", row[0][2:]], capture_output=True, text=True)  # fmt: skip
+    assert rec.returncode == 0, rec.stderr[-2000:]
+    groups = [r.strip("| ").split(" | ") for r in rec.stdout.splitlines() if r.startswith(("| within", "| the others"))]
+    assert sum(int(g[1]) for g in groups) == len(q["image_names"]) and all(float(g[3]) <= float(g[2]) for g in groups)
+    assert int(groups[0][1]) == 0 or float(groups[0][3]) > 0
 
 
 def test_calibrate_screen_localizes_and_stops(tmp_path):
