@@ -28,6 +28,7 @@ May import: dglmapsparse, baselines, table1; the world's truth files, as an anal
 
 import argparse
 import json
+import sys
 import tempfile
 from pathlib import Path
 
@@ -36,6 +37,7 @@ import numpy as np
 import table1
 
 from dglmapsparse import evaluate, graph, localize, select_points, sparsify, synth
+from dglmapsparse.io_utils import InputError
 
 
 def map_classes(world, slice_name, map_dir=None, field="cls"):
@@ -191,6 +193,8 @@ def recovered(run, slice_name, tag):
     the query is localized within (0.25 m, 2°), and the share of them that were full-map inliers."""
     run = Path(run)
     sl = run / "camera_maps" / slice_name
+    if not (sl / "map").is_dir():
+        raise InputError(sl / "map", "missing: --recovered reads a calibrate.py run's camera-1 map")
     full = graph.load_query_arrays(run / "graphs" / slice_name, "test")
     known = set(zip(np.asarray(full["image_names"])[full["image"]].tolist(), full["point"].tolist()))
     with tempfile.TemporaryDirectory() as tmp:
@@ -226,7 +230,10 @@ if __name__ == "__main__":
     for name in slices:
         print(f"\n## {args.run.name} {name}\n")
         if args.recovered:
-            print("\n".join(recovered(args.run, name, args.recovered)))
+            try:
+                print("\n".join(recovered(args.run, name, args.recovered)))
+            except InputError as e:
+                sys.exit(f"analysis: error: {e}")
             continue
         if args.oracle:
             print("\n".join(oracle(args.run, name) + [""] + coverage(args.run, name, args.min_inliers)))

@@ -264,6 +264,9 @@ def test_calibrate_runs_the_three_baselines_on_a_world(tmp_path):
     groups = [r.strip("| ").split(" | ") for r in rec.stdout.splitlines() if r.startswith(("| within", "| the others"))]
     assert sum(int(g[1]) for g in groups) == len(q["image_names"]) and all(float(g[3]) <= float(g[2]) for g in groups)
     assert int(groups[0][1]) == 0 or float(groups[0][3]) > 0
+    bad = subprocess.run([sys.executable, str(ROOT / "experiments" / "analysis.py"), "--run", str(run),
+                          "--recovered", "no-such-selection"], capture_output=True, text=True)  # fmt: skip
+    assert bad.returncode != 0 and len(bad.stderr.strip().splitlines()) == 1 and "no-such-selection" in bad.stderr
 
 
 def test_calibrate_screen_localizes_and_stops(tmp_path):
