@@ -50,6 +50,33 @@ def test_weather_changes_every_class_by_session_and_class():
     assert synth.weather_change(w, conf, 5, 0) is None  # map sessions keep the map's appearance
 
 
+def test_image_share_draws_part_of_the_weather_per_image():
+    """With ``image_share`` the change's norm is kept (the cosine to the map as without it), but two
+    images of one session no longer share it: their observations of a point agree less."""
+    change = [0.0, 0.0, 1.2, 0.0, 0.0, 0.0]
+    s = N_MAP + 2
+    ids = None
+
+    def looks(share):
+        conf, w = world({"weather": {"change": change, "image_share": share}})
+        nonlocal ids
+        ids = np.flatnonzero(w.cls == synth.FACADE)
+        textures = synth.foliage_textures(w, conf, 5)
+        session = synth.weather_change(w, conf, 5, s)
+        return [synth.observed_descriptors(w, ids, s, textures, conf, np.random.default_rng([f]), session, None,
+                                           synth.image_weather(w, ids, conf, 5, s, f)) for f in (1, 2)] + [
+            synth.observed_descriptors(w, ids, 0, textures, conf, np.random.default_rng([9]))]  # fmt: skip
+
+    (a0, b0, m0), (a1, b1, m1), (ah, bh, mh) = looks(0.0), looks(1.0), looks(0.5)
+    to_map = [(a * m).sum(1).mean() for a, m in ((a0, m0), (ah, mh), (a1, m1))]
+    assert max(to_map) - min(to_map) < 0.02, to_map
+    within = [(a * b).sum(1).mean() for a, b in ((a0, b0), (ah, bh), (a1, b1))]
+    assert within[0] > within[1] + 0.05 > within[2] + 0.1, within
+    conf, w = world({"weather": {"change": change}})
+    assert synth.image_weather(w, ids, conf, 5, s, 1) is None  # image_share 0: version 3's files
+    assert synth.image_weather(w, ids, conf, 5, 0, 1) is None  # no map session has weather
+
+
 def test_descriptors_turn_with_the_viewing_direction():
     """Two views of a point match less well the further apart they are taken; without
     view_change the viewpoint does not matter (version 3)."""
@@ -151,7 +178,8 @@ def test_any_number_of_query_sessions_is_calm_by_default():
     [
         ({"weather": {"change": [1.0, 1.0]}}, "weather.change: one value per query session (6)"),
         ({"weather": {"repeatability": [-1, 1, 1, 1, 1, 1]}}, "must be >= 0"),
-        ({"weather": {"saliency_change": 1.5}}, "saliency_change in [0, 1]"),
+        ({"weather": {"saliency_change": 1.5}}, "saliency_change and weather.image_share in [0, 1]"),
+        ({"weather": {"image_share": -0.1}}, "weather.image_share in [0, 1]"),
         ({"weather": {"class_change": {"tree": 1.0}}}, "weather.class_change.tree: unknown key"),
         ({"view_scale_deg": 0}, "view_scale_deg must be > 0"),
     ],

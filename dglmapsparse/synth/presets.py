@@ -97,8 +97,10 @@ class Weather:
     never not at all). ``repeatability``: a factor on every detection probability in that
     session. ``saliency_change``: the share of a point's saliency drawn anew in each query
     session (another light picks other corners), so that the map's counts predict less well what
-    a query detects. Empty tuples and zero (the defaults, for any number of query sessions):
-    version 3's query side."""
+    a query detects. ``image_share``: the share of the change's variance drawn anew in every query
+    image (exposure, blur, wet glass, the sun's glint from that very spot) rather than once per
+    session, so that a point matched by one query says less about the next; its norm is kept.
+    Empty tuples and zero (the defaults, for any number of query sessions): version 3's query side."""
 
     change: Tuple[float, ...] = ()  # empty: no change in any session
     class_change: Dict[str, float] = field(
@@ -106,6 +108,7 @@ class Weather:
     )
     repeatability: Tuple[float, ...] = ()  # empty: 1 in every session
     saliency_change: float = 0.0
+    image_share: float = 0.0
 
 
 @dataclass
@@ -270,11 +273,12 @@ def check(conf: WorldConfig, source) -> WorldConfig:
         min(w.change, default=0) < 0
         or min(w.repeatability, default=1) < 0
         or not 0 <= w.saliency_change <= 1
+        or not 0 <= w.image_share <= 1
         or conf.depth_noise < 0
         or conf.view_change < 0
     ):
         raise InputError(source, "weather.change, weather.repeatability, depth_noise and view_change must be >= 0, "
-                         "weather.saliency_change in [0, 1]")  # fmt: skip
+                         "weather.saliency_change and weather.image_share in [0, 1]")  # fmt: skip
     if not 0 <= conf.facade_repeat <= 1 or conf.facade_period <= 0 or conf.repeat_spread < 0:
         raise InputError(source, "facade_repeat must lie in [0, 1], facade_period be > 0, repeat_spread >= 0")
     if conf.view_scale_deg <= 0:

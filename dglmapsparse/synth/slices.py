@@ -11,7 +11,16 @@ import numpy as np
 from .. import pairs
 from .presets import CLASSES, DIM, GLOBAL_TYPE, WorldConfig, session_starts
 from .retrieval import _global_config, _pairs, _write_global_features
-from .street import _unit, detect, foliage_textures, make_world, observed_descriptors, session_cameras, weather_change
+from .street import (
+    _unit,
+    detect,
+    foliage_textures,
+    image_weather,
+    make_world,
+    observed_descriptors,
+    session_cameras,
+    weather_change,
+)
 
 FRAME_INTERVAL_US = 100_000  # 10 frames a second, as a car at 20 m/s records every 2 m
 
@@ -45,7 +54,8 @@ def _write_session_images(folder, world, tree, conf, sessions, seed, textures, r
             ts = start_us + (f // 2) * FRAME_INTERVAL_US  # the two cameras of a frame share its time
             rng = np.random.default_rng([seed, 2, s, f])
             ids, uv, depth = detect(world, tree, conf, centre, R, s, rng)
-            desc = observed_descriptors(world, ids, s, textures, conf, rng, weather, centre)
+            own = image_weather(world, ids, conf, seed, s, f)
+            desc = observed_descriptors(world, ids, s, textures, conf, rng, weather, centre, own)
             n_extra = rng.poisson(conf.distractor_ratio * len(ids))
             extra_uv = rng.uniform([0, 0], [conf.width, conf.height], (n_extra, 2)).astype(np.float32)
             order = rng.permutation(len(ids) + n_extra)  # keypoint files are not sorted by kind

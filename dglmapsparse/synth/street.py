@@ -287,10 +287,13 @@ def view_change(world, ids, centre, conf: WorldConfig):
     return (conf.view_change / np.sqrt(2)) * turn
 
 
-def observed_descriptors(world, ids, session, textures, conf: WorldConfig, rng, weather=None, centre=None):
+def observed_descriptors(
+    world, ids, session, textures, conf: WorldConfig, rng, weather=None, centre=None, image_weather=None
+):
     """Per-observation descriptors: the point's own, its season's for foliage, turned by the
     viewing direction from ``centre`` (``view_change``), changed by the session's weather
-    (``weather_change``), plus noise."""
+    (``weather_change``, (N, DIM)) and this image's share of it (``image_weather``, (len(ids), DIM)),
+    plus noise."""
     d = world.base[ids].copy()
     leaf = world.cls[ids] == FOLIAGE
     if leaf.any():
@@ -298,8 +301,8 @@ def observed_descriptors(world, ids, session, textures, conf: WorldConfig, rng, 
         d[leaf] = by_texture[conf.seasons[world.seasons[session]].texture][row[ids[leaf]]]
     if world.view_words is not None and centre is not None:
         d = _unit(d + view_change(world, ids, centre, conf))
-    if weather is not None:
-        d = _unit(d + weather[ids])
+    if weather is not None or image_weather is not None:
+        d = _unit(d + (0 if weather is None else weather[ids]) + (0 if image_weather is None else image_weather))
     return _unit(d + conf.desc_noise / np.sqrt(DIM) * rng.normal(size=d.shape))
 
 
@@ -309,8 +312,25 @@ def weather_change(world, conf: WorldConfig, seed, session):
     k = session - len(conf.map_seasons)
     if k < 0 or not conf.weather.change or conf.weather.change[k] == 0:
         return None
-    scale = conf.weather.change[k] * np.array([conf.weather.class_change[c] for c in CLASSES])[world.cls]
+    if conf.weather.image_share == 1:
+        return None
+    scale = _weather_scale(world, conf, k, np.arange(len(world.cls))) * np.sqrt(1 - conf.weather.image_share)
     direction = np.random.default_rng([seed, 29, session]).standard_normal((len(world.cls), DIM), dtype=np.float32)
+    return direction * (scale / np.sqrt(DIM)).astype(np.float32)[:, None]
+
+
+def _weather_scale(world, conf: WorldConfig, k, ids):
+    return conf.weather.change[k] * np.array([conf.weather.class_change[c] for c in CLASSES])[world.cls[ids]]
+
+
+def image_weather(world, ids, conf: WorldConfig, seed, session, frame):
+    """(len(ids), DIM) float32: this query image's own share of its session's weather
+    (``Weather.image_share``), drawn anew per image; None where there is none."""
+    k = session - len(conf.map_seasons)
+    if k < 0 or not conf.weather.change or conf.weather.change[k] == 0 or conf.weather.image_share == 0:
+        return None
+    scale = _weather_scale(world, conf, k, ids) * np.sqrt(conf.weather.image_share)
+    direction = np.random.default_rng([seed, 31, session, frame]).standard_normal((len(ids), DIM), dtype=np.float32)
     return direction * (scale / np.sqrt(DIM)).astype(np.float32)[:, None]
 
 
