@@ -89,8 +89,11 @@ def camera_slice(slice_dir, out, camera, topk=None):
     return out
 
 
-def evaluate_slice(out, slice_dir, name, gdir, methods, budgets, seeds, conf, timings, camera=CAMERAS[1]):
-    """Full map, then every method × budget × seed on the slice's test queries (camera 1)."""
+def evaluate_slice(out, slice_dir, name, gdir, methods, budgets, seeds, conf, timings, camera=CAMERAS[1],
+                   queries="test", variant=""):  # fmt: skip
+    """Full map, then every method × budget × seed on the slice's test queries (camera 1).
+    ``queries``: the graph's query set ILP(query) selects on; ``variant``: added to each selection's
+    tag (``METHOD{variant}-BUDGET-sSEED``), so that selections on another query set sit beside."""
     pairs = slice_dir / "pairs_query_map.txt"
     evals = out / "evals" / name
     stage(
@@ -104,14 +107,14 @@ def evaluate_slice(out, slice_dir, name, gdir, methods, budgets, seeds, conf, ti
     for budget in budgets:
         for method in methods:
             for seed in seeds[:1] if method in DETERMINISTIC else seeds:
-                tag = f"{method}-{budget}-s{seed}"
+                tag = f"{method}{variant}-{budget}-s{seed}"
                 if (evals / tag).exists():
                     continue
                 sel = out / "selections" / name / f"{tag}.json"
                 stage(
                     f"select {name} {tag}",
                     sel,
-                    lambda: select_points.main(method, gdir, budget, sel, conf, seed, queries="test"),
+                    lambda: select_points.main(method, gdir, budget, sel, conf, seed, queries=queries),
                     timings,
                 )
                 sparsify_evaluate(out, slice_dir, name, tag, sel, timings, camera)

@@ -4,8 +4,8 @@
                                     [--street-length M] [--selection-seeds 0,1,2]
                                     [--random-fractions ...] [--ilp-fractions ...]
                                     [--ilp-max-nodes 1000] [--slices slice1] [--json FILE] [--runs DIR]
-                                    [--test-map camera|both] [--screen]
-    python experiments/calibrate.py --combine RUN [RUN ...] [--min-inliers N] [--json FILE]
+                                    [--test-map camera|both] [--screen] [--oracle inliers|correspondences]
+    python experiments/calibrate.py --combine RUN [RUN ...] [--min-inliers N] [--oracle ...] [--json FILE]
 
 For each world seed it writes the world (``synth``, the preset with ``--world-config`` and, for a
 quicker search, a shorter street: fewer images per slice at the same density per image), and on
@@ -27,6 +27,13 @@ writes them. Every finished stage is reused (``runs/calibrate-...``). ``--combin
 run folders together (one per test slice, say, run as parallel processes with ``--slices``);
 ``--min-inliers N`` rescores them as if registration needed N RANSAC inliers.
 
+``--oracle`` is what ILP(query) knows of the test queries. ``inliers`` (the default, version 3's
+study): their RANSAC inliers on the full map. ``correspondences``: every 2D-3D correspondence
+their localization posed, before RANSAC (the paper's "2D-3D matches"; docs/synthetic-world.md,
+"What ILP(query) is given"). Its selections are tagged ``ilp-query-corr-...`` and sit beside the
+others in a run folder, so a finished run gains them without a new world or localization of the
+sparse maps already made; ``--combine --oracle`` picks which ILP(query) row a report uses.
+
 It also prints, per test slice, the *oracle ceiling*: the test-query inliers per kept keypoint of the
 points holding the most of them (what ILP(query) may select, knowing the test queries' inliers on
 the full map), over the map's mean (what Random keeps), at the paper's four shares of the kpts.
@@ -40,6 +47,7 @@ May import: dglmapsparse, baselines, probe_world, run_experiment, seed_sweep, ta
 
 import argparse
 import json
+import shutil
 import sys
 from dataclasses import asdict
 from pathlib import Path
@@ -56,6 +64,7 @@ from dglmapsparse.io_utils import InputError, atomic_dir, to_json
 
 ROWS = ("random", "ilp-map", "ilp-query")
 KEYS = tuple(evaluate.THRESHOLDS)
+ORACLES = {"inliers": ("test", ""), "correspondences": ("test-matches", "-corr")}  # query set, selection tag
 # budgets as fractions of a slice's map points: Random's #kpts follow its points, the ILPs keep
 # points seen more often, so their fractions reach lower; together they bracket the four sizes
 RANDOM_FRACTIONS = (0.006, 0.012, 0.02, 0.035, 0.06, 0.09)
@@ -96,7 +105,7 @@ def write_world(world, preset, seed, overrides, config, only=None):
 
 
 def run_world(out, preset, seed, overrides, config, selection_seeds, conf, random_fractions, ilp_fractions,
-              only=None, screen=False, test_map="camera"):  # fmt: skip
+              only=None, screen=False, test_map="camera", oracle="inliers"):  # fmt: skip
     """Write one world (or its slices ``only``) and evaluate the three baselines on its test
     slices (with ``screen``, only localize the test queries); returns the records, world.json, and
     each test slice's oracle ceiling and full-map recall (of that localization)."""
@@ -114,10 +123,20 @@ def run_world(out, preset, seed, overrides, config, selection_seeds, conf, rando
             stage(
                 f"camera-1 map of {name}", sl, lambda: baselines.camera_slice(world / name, sl, "cam1", topk), timings
             )
-        pairs = sl / "pairs_query_map.txt"
+        pairs, posed = sl / "pairs_query_map.txt", out / "localized" / name / "test-matches"
+        queries = {"test": loc, **({"test-matches": posed} if oracle == "correspondences" else {})}
+        if "test-matches" in queries and loc.exists() and not posed.exists():  # a finished run, asked for more
+            again = out / "tmp" / name / "localized-again"
+            stage(f"localize {name} test queries: correspondences", posed,
+                  lambda: localize.main(sl / "map", sl / "query", pairs, again, sensors=["cam1"],
+                                        correspondences_out=posed), timings)  # fmt: skip
+            shutil.rmtree(again, ignore_errors=True)  # its inliers are ``loc``'s: the same localization
         stage(f"localize {name} test queries", loc,
-              lambda: localize.main(sl / "map", sl / "query", pairs, loc, sensors=["cam1"]), timings)  # fmt: skip
-        stage(f"graph {name}", gdir, lambda: graph.main(sl / "map", gdir, {"test": loc}, splits=["cam1=test"]),
+              lambda: localize.main(sl / "map", sl / "query", pairs, loc, sensors=["cam1"],
+                                    correspondences_out=queries.get("test-matches")), timings)  # fmt: skip
+        if gdir.exists() and set(queries) - set(graph.load_meta(gdir)["queries"]):
+            shutil.rmtree(gdir)  # built before this query set was asked for: the same graph, rebuilt
+        stage(f"graph {name}", gdir, lambda: graph.main(sl / "map", gdir, queries, splits=["cam1=test"]),
               timings)  # fmt: skip
         ceilings[name] = baselines.oracle_ceiling(gdir, table1.paper_fractions())
         full[name] = evaluate.localized_recall(loc, sl / "query", ["cam1"])
@@ -126,9 +145,20 @@ def run_world(out, preset, seed, overrides, config, selection_seeds, conf, rando
         n = graph.load_meta(gdir)["n_points"]
         baselines.evaluate_slice(out, sl, name, gdir, ["random"], budgets(n, random_fractions), selection_seeds,
                                  conf, timings)  # fmt: skip
-        baselines.evaluate_slice(out, sl, name, gdir, ["ilp-map", "ilp-query"], budgets(n, ilp_fractions),
-                                 selection_seeds, conf, timings)  # fmt: skip
-    return ([] if screen else baselines.collect(out)), info, ceilings, full
+        baselines.evaluate_slice(out, sl, name, gdir, ["ilp-map"], budgets(n, ilp_fractions), selection_seeds,
+                                 conf, timings)  # fmt: skip
+        baselines.evaluate_slice(out, sl, name, gdir, ["ilp-query"], budgets(n, ilp_fractions), selection_seeds,
+                                 conf, timings, queries=ORACLES[oracle][0], variant=ORACLES[oracle][1])  # fmt: skip
+    return ([] if screen else oracle_records(baselines.collect(out), oracle)), info, ceilings, full
+
+
+def oracle_records(records, oracle):
+    """``records`` with the ILP(query) row of ``oracle`` only (its selections' tags say which)."""
+    want = oracle == "correspondences"
+    return [
+        r for r in records
+        if r["method"] != "ilp-query" or Path(r["eval"]).name.startswith("ilp-query-corr-") == want
+    ]  # fmt: skip
 
 
 def cells(records):
@@ -185,7 +215,7 @@ def summary_lines(fig):
 
 def main(seeds, preset="dense", config=None, street_length=None, selection_seeds=(0, 1, 2), runs=ROOT / "runs",
          random_fractions=RANDOM_FRACTIONS, ilp_fractions=ILP_FRACTIONS, max_nodes=kcover.MAX_NODES, json_out=None,
-         only=None, screen=False, test_map="camera"):  # fmt: skip
+         only=None, screen=False, test_map="camera", oracle="inliers"):  # fmt: skip
     paper = table1.read_paper()
     overrides = {"street_length": street_length} if street_length else None
     conf = kcover.KCoverConfig(solver="cbc", max_nodes=max_nodes)
@@ -197,7 +227,8 @@ def main(seeds, preset="dense", config=None, street_length=None, selection_seeds
         out = (Path(runs) / f"calibrate-{preset}-{seed}{tag}").absolute()
         out.mkdir(parents=True, exist_ok=True)
         records, info, ceilings, full = run_world(out, preset, seed, overrides, config, selection_seeds, conf,
-                                                  random_fractions, ilp_fractions, only, screen, test_map)  # fmt: skip
+                                                  random_fractions, ilp_fractions, only, screen, test_map,
+                                                  oracle)  # fmt: skip
         world = seed_sweep.world_row(seed, out / "world", info)
         full_lines = [f"full map {k}: " + " / ".join(f"{v[t]:.3f}" for t in KEYS) for k, v in full.items() if v]
         print("\n".join([f"\n## world seed {seed}", *full_lines]
@@ -236,7 +267,7 @@ def rescored(record, min_inliers):
     return dict(record, recall=evaluate.registered_recall(json.loads(path.read_text())["queries"], min_inliers))
 
 
-def combine(runs, json_out=None, min_inliers=None):
+def combine(runs, json_out=None, min_inliers=None, oracle="inliers"):
     """The cells, figures and goals of finished run folders' records together: e.g. one run per
     test slice (``--slices``), run as parallel processes. With ``min_inliers``, every recall is
     rescored as if registration needed that many inliers (COLMAP's image_registrator's rule)."""
@@ -245,13 +276,17 @@ def combine(runs, json_out=None, min_inliers=None):
         path = run / "results.json"
         if not path.is_file():
             raise InputError(path, "missing: not a finished calibrate.py run folder")
-        records += [dict(r, slice=f"{run.name}/{r['slice']}") for r in json.loads(path.read_text())]
+        mine = oracle_records(json.loads(path.read_text()), oracle)
+        if not any(r["method"] == "ilp-query" for r in mine) and any(r["method"] == "ilp-map" for r in mine):
+            raise InputError(path, f"no ILP(query) records on the {oracle} oracle: run it with --oracle {oracle}")
+        records += [dict(r, slice=f"{run.name}/{r['slice']}") for r in mine]
     if min_inliers is not None:
         records = [rescored(r, min_inliers) for r in records]
-    title = f"## {len(runs)} run folder(s) together" + (
+    title = f"## {len(runs)} run folder(s) together, ILP(query) on the test queries' {oracle}" + (
         f", registration with >= {min_inliers} inliers" if min_inliers else ""
     )
-    report = dict(runs=[str(r) for r in runs], min_inliers=min_inliers, **together(records, title, paper))
+    report = dict(runs=[str(r) for r in runs], min_inliers=min_inliers, oracle=oracle,
+                  **together(records, title, paper))  # fmt: skip
     if json_out:
         Path(json_out).write_text(to_json(report, indent=1) + "\n")
     return report
@@ -284,15 +319,21 @@ if __name__ == "__main__":
         help="camera (the paper's split): camera 1's map images make the test map; both: the whole map",
     )
     parser.add_argument("--screen", action="store_true", help="stop after the full-map localization: the ceiling")
+    parser.add_argument(
+        "--oracle",
+        choices=sorted(ORACLES),
+        default="inliers",
+        help="what ILP(query) selects on: the test queries' full-map inliers, or every correspondence posed",
+    )
     args = parser.parse_args()
     if not args.seeds and not args.combine:
         parser.error("give --seeds, or --combine RUN [RUN ...]")
     try:
         if args.combine:
-            combine(args.combine, args.json, args.min_inliers)
+            combine(args.combine, args.json, args.min_inliers, args.oracle)
             sys.exit(0)
         main(args.seeds, args.preset, args.world_config, args.street_length, args.selection_seeds, args.runs,
              args.random_fractions, args.ilp_fractions, args.ilp_max_nodes, args.json,
-             args.slices.split(",") if args.slices else None, args.screen, args.test_map)  # fmt: skip
+             args.slices.split(",") if args.slices else None, args.screen, args.test_map, args.oracle)  # fmt: skip
     except InputError as e:
         sys.exit(f"calibrate: error: {e}")

@@ -92,11 +92,18 @@ def test_localized_query_kapture_holds_the_inliers(synth_tiny, tmp_path):
     slice0 = synth_tiny / "slice0"
     result = run_cli(
         "localize", "--map", slice0 / "map", "--query", slice0 / "query", "--pairs", slice0 / "pairs_query_map.txt",
-        "--out", tmp_path / "loc", "--query-sensors", "cam1",
+        "--out", tmp_path / "loc", "--query-sensors", "cam1", "--correspondences-out", tmp_path / "all",
     )  # fmt: skip
     assert result.returncode == 0, result.stderr
     kmap = kapture_io.load_map(slice0 / "map")
     q = kapture_io.load_localized_queries(tmp_path / "loc", len(kmap.points_xyz))
+    # --correspondences-out: the same localization, every posed 2D-3D match as an observation
+    every = kapture_io.load_localized_queries(tmp_path / "all", len(kmap.points_xyz))
+    assert every.images.names == q.images.names and len(every.obs.point) > 2 * len(q.obs.point)
+    as_set = {(every.images.names[i], p) for i, p in zip(every.obs.image.tolist(), every.obs.point.tolist())}
+    assert {(q.images.names[i], p) for i, p in zip(q.obs.image.tolist(), q.obs.point.tolist())} <= as_set
+    assert (tmp_path / "all" / "sensors" / "trajectories.txt").read_text() == (
+        tmp_path / "loc" / "sensors" / "trajectories.txt").read_text()  # fmt: skip
     assert all(n.split("/")[1] == "cam1" for n in q.images.names) and len(q.obs.point) > 500
     # the inliers reproject near the RANSAC threshold under the estimated pose; pycolmap refines
     # the pose on RANSAC's inliers after choosing them, so a few end up slightly beyond it

@@ -91,9 +91,9 @@ def kapture_cam0(synth_tiny, tmp_path_factory):
     return SimpleNamespace(slice0=slice0, root=root, loc=loc, m=m, q=q, fast=fast)
 
 
-def per_query(loc):
-    """{query: its inliers as a set of (keypoint, map point)}."""
-    inl = loc.inliers
+def per_query(loc, what="inliers"):
+    """{query: its inliers (or correspondences) as a set of (keypoint, map point)}."""
+    inl = getattr(loc, what)
     pairs_of = set(zip(inl["query"].tolist(), inl["keypoint"].tolist(), inl["point"].tolist()))
     return {name: {(k, p) for i, k, p in pairs_of if i == qi} for qi, name in enumerate(loc.names)}
 
@@ -112,6 +112,10 @@ def test_kapture_localizer_output_feeds_the_graph(kapture_cam0, tmp_path):
     differ = [name for name in k.loc.names if ours[name] != ref[name]]
     assert not differ, f"fast and kapture inliers differ on {differ}"
     assert k.fast.n_matches == k.loc.n_matches
+    # and the same correspondences, each query's inliers among them, one row per posed match
+    ours, ref = per_query(k.fast, "correspondences"), per_query(k.loc, "correspondences")
+    assert ours == ref and all(per_query(k.loc)[name] <= ref[name] for name in k.loc.names)
+    assert len(k.loc.correspondences["point"]) == sum(k.loc.n_matches.values()) > 2 * n_inliers
 
 
 def test_kapture_localizer_merges_no_query_pose(kapture_cam0):

@@ -295,6 +295,27 @@ def test_calibrate_runs_the_three_baselines_on_a_world(tmp_path):
     bad = subprocess.run([sys.executable, str(ROOT / "experiments" / "analysis.py"), "--run", str(run),
                           "--recovered", "no-such-selection"], capture_output=True, text=True)  # fmt: skip
     assert bad.returncode != 0 and len(bad.stderr.strip().splitlines()) == 1 and "no-such-selection" in bad.stderr
+    # --oracle correspondences on the finished run: ILP(query) gains selections on every posed
+    # correspondence (a superset of the inliers), beside the others; nothing else is redone
+    no_corr = calibrate_cli(["--combine", str(run), "--oracle", "correspondences"])
+    assert no_corr.returncode != 0 and "run it with --oracle correspondences" in no_corr.stderr
+    corr = calibrate_cli(args + ["--oracle", "correspondences", "--json", str(tmp_path / "corr.json")])
+    assert corr.returncode == 0, corr.stderr[-3000:]
+    redone = [x for x in corr.stdout.splitlines() if x.startswith("[") and x.endswith("] ...")]
+    assert redone and all(("ilp-query-corr-" in x or "correspondences" in x or "[graph" in x) for x in redone), redone
+    posed = np.load(run / "graphs" / "slice0" / "queries_test-matches.npz")
+    pairs_of = set(zip(posed["image"].tolist(), posed["point"].tolist()))
+    assert len(posed["point"]) > 2 * len(q["point"]) and set(zip(q["image"].tolist(), q["point"].tolist())) <= pairs_of
+    tags = sorted(p.stem for p in (run / "selections" / "slice0").glob("ilp-query-corr-*.json"))
+    assert len(tags) == 2
+    info = json.loads((run / "selections" / "slice0" / f"{tags[0]}.json").read_text())["info"]
+    assert info["visibility"] == "queries test-matches"
+    cells_corr = json.loads((tmp_path / "corr.json").read_text())["seeds"]["4"]["cells"]
+    assert cells_corr["random"] == seed["cells"]["random"] and cells_corr["ilp-map"] == seed["cells"]["ilp-map"]
+    both = [calibrate_cli(["--combine", str(run), "--oracle", o, "--json", str(tmp_path / f"{o}.json")]) for o in
+            ("inliers", "correspondences")]  # fmt: skip
+    assert all(b.returncode == 0 for b in both) and line in both[0].stdout
+    assert json.loads((tmp_path / "correspondences.json").read_text())["cells"]["ilp-query"] == cells_corr["ilp-query"]
 
 
 def test_calibrate_screen_localizes_and_stops(tmp_path):

@@ -49,7 +49,17 @@ from ..devices import DEVICES, resolve_device, worker_count
 from ..io_utils import InputError, atomic_dir
 from ..kapture_io import feature_config, write_kapture
 from ..pairs import MAX_UNKNOWN_SHARE, read_pairs
-from .inputs import LOCALIZERS, RANSACS, Localization, LocalizeConfig, MapIndex, Queries, read_map, read_queries
+from .inputs import (
+    LOCALIZERS,
+    OBSERVATIONS,
+    RANSACS,
+    Localization,
+    LocalizeConfig,
+    MapIndex,
+    Queries,
+    read_map,
+    read_queries,
+)
 from .kapture_pipeline import kapture_inliers, localize_kapture, write_query_kapture
 from .matching import (
     Correspondences,
@@ -74,7 +84,8 @@ from .ransac import (
 from .rounding import PRECISIONS
 
 __all__ = [
-    "LOCALIZERS", "RANSACS", "Localization", "LocalizeConfig", "MapIndex", "Queries", "read_map", "read_queries",
+    "LOCALIZERS", "OBSERVATIONS", "RANSACS", "Localization", "LocalizeConfig", "MapIndex", "Queries", "read_map",
+    "read_queries",
     "kapture_inliers", "localize_kapture", "write_query_kapture", "Correspondences", "MatchingInputs",
     "matching_inputs", "correspondences", "first_unique",
     "mutual_matches", "reference_mutual_matches", "PRECISIONS", "MatchStats", "product_floor", "MIN_INLIERS",
@@ -114,7 +125,8 @@ def localize_fast(m: MapIndex, q: Queries, pairs, conf: LocalizeConfig) -> Local
         "correspondence_seconds": t1 - t0, "ransac_seconds": time.time() - t1,
         "workers": worker_count(conf.workers), "device": resolve_device(conf.device),
     }  # fmt: skip
-    return Localization(list(q.names), poses, n_matches, n_inliers, inliers, time.time() - t0, info)
+    posed = {"query": c.query, "keypoint": c.keypoint, "point": c.point}
+    return Localization(list(q.names), poses, n_matches, n_inliers, inliers, time.time() - t0, info, posed)
 
 
 def localize(
@@ -152,17 +164,22 @@ def localize(
     return localize_kapture(m, q, pairs, Path(work), conf), m, q
 
 
-def write_localized(out, loc: Localization, q: Queries, with_observations=True):
-    """A localized query kapture: the queries, estimated poses and inlier 2D-3D matches."""
+def write_localized(out, loc: Localization, q: Queries, with_observations=True, kind="inliers"):
+    """A localized query kapture: the queries, estimated poses and, as its observations, the inlier
+    2D-3D matches (``kind="inliers"``) or every correspondence posed to RANSAC
+    (``"correspondences"``, localized queries or not)."""
+    if kind not in OBSERVATIONS:
+        raise InputError(kind, f"unknown observations; choose from {OBSERVATIONS}")
     base = kapture.Kapture(sensors=q.kd.sensors, rigs=q.kd.rigs, records_camera=q.kd.records_camera)
     records = {r[2]: (r[0], r[1]) for r in kapture.flatten(q.kd.records_camera)}
     base.trajectories = kapture.Trajectories()
     for name, pose in loc.poses.items():
         base.trajectories[records[name]] = pose
     observations = None
-    if with_observations and loc.inliers is not None:
+    matches = loc.inliers if kind == "inliers" else loc.correspondences
+    if with_observations and matches is not None:
         observations = kapture.Observations()
-        for qi, k, p in zip(*(loc.inliers[key].tolist() for key in ("query", "keypoint", "point"))):
+        for qi, k, p in zip(*(matches[key].tolist() for key in ("query", "keypoint", "point"))):
             observations.add(p, q.keypoints_type, loc.names[qi], k)
         write_kapture(out, base, loc.names, q.keypoints_dir, q.descriptors_dir, observations=observations,
                       feature_types=q.feature_types)  # fmt: skip
@@ -172,8 +189,10 @@ def write_localized(out, loc: Localization, q: Queries, with_observations=True):
 
 def main(
     map_dir, query_dir, pairs_file, out, localizer="fast", keypoints=None, descriptors=None, conf=None, sensors=None,
-    allow_unknown_pairs=False,
+    allow_unknown_pairs=False, correspondences_out=None,
 ):  # fmt: skip
+    """Localize and write ``out`` (inliers as observations); with ``correspondences_out``, also the
+    same localization with every posed correspondence as observations (one localization, two kaptures)."""
     with atomic_dir(out) as tmp:
         loc, _, q = localize(
             map_dir, query_dir, pairs_file, localizer, keypoints, descriptors, conf, tmp / "work", sensors,
@@ -181,6 +200,9 @@ def main(
         )  # fmt: skip
         shutil.rmtree(tmp / "work", ignore_errors=True)
         write_localized(tmp, loc, q)
+        if correspondences_out is not None:
+            with atomic_dir(correspondences_out) as tmp_all:
+                write_localized(tmp_all, loc, q, kind="correspondences")
     how = localizer if localizer == "kapture" else f"{localizer}, {loc.info['ransac']} RANSAC"
     print(f"{out}: {len(loc.poses)}/{len(loc.names)} queries localized ({how}, {loc.seconds:.1f} s)")
     return loc
@@ -234,7 +256,12 @@ def add_localizer_arguments(parser: argparse.ArgumentParser):
 
 def add_arguments(parser: argparse.ArgumentParser):
     add_localizer_arguments(parser)
-    parser.add_argument("--out", required=True, help="output localized query kapture")
+    parser.add_argument("--out", required=True, help="output localized query kapture (inliers as observations)")
+    parser.add_argument(
+        "--correspondences-out",
+        help="also write the same localization with every 2D-3D correspondence posed to RANSAC as its "
+        "observations (one reading of the paper's ILP(query) input; docs/synthetic-world.md)",
+    )
 
 
 def config(args):
@@ -255,5 +282,5 @@ def run(args):
     sensors = args.query_sensors.split(",") if args.query_sensors else None
     main(
         args.map, args.query, args.pairs, args.out, args.localizer, args.keypoints, args.descriptors, conf, sensors,
-        args.allow_unknown_pairs,
+        args.allow_unknown_pairs, args.correspondences_out,
     )  # fmt: skip

@@ -31,6 +31,7 @@ from ..kapture_io import (
 )
 
 LOCALIZERS = ("fast", "kapture")
+OBSERVATIONS = ("inliers", "correspondences")  # what a localized query kapture stores as observations
 RANSACS = ("pycolmap", "poselib")  # the fast localizer's PnP RANSAC; kapture's pipeline is pycolmap's
 
 
@@ -59,6 +60,7 @@ class Localization:
     inliers: Optional[dict] = None  # {"query", "keypoint", "point"} arrays of the inlier 2D-3D matches
     seconds: float = 0.0
     info: dict = field(default_factory=dict)
+    correspondences: Optional[dict] = None  # the same arrays of every 2D-3D match posed to RANSAC
 
 
 @dataclass

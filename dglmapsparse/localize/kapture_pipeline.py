@@ -40,16 +40,17 @@ class _Ids:
         return (i, i, i)
 
 
-def kapture_inliers(merged, pairs_file, pairs, m: MapIndex, q: Queries, reports) -> dict:
-    """The kapture localizer's inlier 2D-3D matches, laid out as the fast localizer's: {"query",
-    "keypoint", "point"} arrays, by query in ``q.names`` order.
+def kapture_inliers(merged, pairs_file, pairs, m: MapIndex, q: Queries, reports):
+    """The kapture localizer's inlier 2D-3D matches and every correspondence it posed, each laid out
+    as the fast localizer's: {"query", "keypoint", "point"} arrays, by query in ``q.names`` order.
 
     kapture_pycolmap_localize.py's detailed report (``reports``: {query index: its json}) gives
     RANSAC's inliers as indices into the correspondences it posed (``num_inliers``; ``inliers``,
     the mask, is written as numpy's text, elided beyond 1000 entries), and not the correspondences.
     They come from kapture-localization's own get_correspondences, called as the script calls it
     (same matches, pairs in file order, the map's observations, its default strategies, which
-    localize_kapture keeps), with _Ids for the query keypoints and the points3d.
+    localize_kapture keeps), with _Ids for the query keypoints and the points3d; for every query
+    with pairs, localized or not.
     """
     from types import SimpleNamespace
 
@@ -65,28 +66,37 @@ def kapture_inliers(merged, pairs_file, pairs, m: MapIndex, q: Queries, reports)
     rows = np.flatnonzero(np.isin(m.obs_image, paired))
     image_of = np.asarray(m.names, dtype=object)[m.obs_image[rows]].tolist()
     point_id_from_obs = dict(zip(zip(image_of, m.obs_keypoint[rows].tolist()), m.obs_point[rows].tolist()))
-    found = {key: [np.zeros(0, dtype=np.int64)] for key in ("query", "keypoint", "point")}
+    keys = ("query", "keypoint", "point")
+    found = {key: [np.zeros(0, dtype=np.int64)] for key in keys}
+    posed = {key: [np.zeros(0, dtype=np.int64)] for key in keys}
     skip = [t for t in kcsv.KAPTURE_LOADABLE_TYPES if t not in (kapture.RecordsCamera, kapture.Matches)]
     with kcsv.get_all_tar_handlers(str(merged)) as tar_handlers:
         kd = kcsv.kapture_from_dir(str(merged), str(pairs_file), skip, tar_handlers)
         kd.matches[ktype].normalize()
         ids = _Ids()
         view = SimpleNamespace(matches=kd.matches, points3d=ids)  # all get_correspondences reads of it
-        for qi, (path, detail) in sorted(reports.items()):
-            name = q.names[qi]
+        for qi, name in enumerate(q.names):
+            if name not in pairs:
+                continue
             kps, _, pts, _ = get_correspondences(view, ktype, str(merged), tar_handlers, name, pairs[name],
                                                  point_id_from_obs, ids, None, DuplicateCorrespondencesStrategy.ignore,
                                                  RerankCorrespondencesStrategy.none)  # fmt: skip
+            kps = np.asarray(kps, dtype=np.int64).reshape(-1, 2)[:, 0]
+            pts = np.asarray(pts, dtype=np.int64).reshape(-1, 3)[:, 0]
+            for key, v in zip(keys, (np.full(len(pts), qi, dtype=np.int64), kps, pts)):
+                posed[key].append(v)
+            if qi not in reports:
+                continue
+            path, detail = reports[qi]
             if len(pts) != detail["num_correspondences"]:
                 raise RuntimeError(
                     f"{path}: {detail['num_correspondences']} correspondences posed, "
                     f"but get_correspondences gives {len(pts)}: did the pipeline's options change?"
                 )
             inl = np.asarray(detail["num_inliers"], dtype=np.int64)
-            found["query"].append(np.full(len(inl), qi, dtype=np.int64))
-            found["keypoint"].append(np.asarray(kps, dtype=np.int64).reshape(-1, 2)[inl, 0])
-            found["point"].append(np.asarray(pts, dtype=np.int64).reshape(-1, 3)[inl, 0])
-    return {key: np.concatenate(parts) for key, parts in found.items()}
+            for key, v in zip(keys, (np.full(len(inl), qi, dtype=np.int64), kps[inl], pts[inl])):
+                found[key].append(v)
+    return tuple({key: np.concatenate(parts) for key, parts in d.items()} for d in (found, posed))
 
 
 def localize_kapture(m: MapIndex, q: Queries, pairs, work, conf: LocalizeConfig) -> Localization:
@@ -124,5 +134,7 @@ def localize_kapture(m: MapIndex, q: Queries, pairs, work, conf: LocalizeConfig)
             reports[qi] = (report, json.loads(report.read_text()))
             n_matches[name] = int(reports[qi][1]["num_correspondences"])
             n_inliers[name] = len(reports[qi][1]["num_inliers"])  # the inliers' indices, despite its name
-    inliers = kapture_inliers(merged, pairs_file, kept, m, q, reports)
-    return Localization(list(q.names), poses, n_matches, n_inliers, inliers, time.time() - t0, {"log": str(log)})
+    inliers, posed = kapture_inliers(merged, pairs_file, kept, m, q, reports)
+    return Localization(
+        list(q.names), poses, n_matches, n_inliers, inliers, time.time() - t0, {"log": str(log)}, correspondences=posed
+    )

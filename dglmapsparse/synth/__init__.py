@@ -89,7 +89,8 @@ __all__ = [
     "CAR", "CLASSES", "DIM", "FACADE", "FOLIAGE", "GLOBAL_TYPE", "GROUND", "POLE", "PRESETS", "WORLD_VERSION",
     "Appearance", "Preset", "Retrieval", "Season", "Weather", "WorldConfig", "check", "session_starts", "world_config",
     "global_descriptors", "generate_slice", "World", "base_descriptors", "detect", "foliage_textures", "make_world",
-    "observed_descriptors", "session_cameras", "weather_change", "image_weather", "check_same_world", "main", "add_arguments", "run",
+    "observed_descriptors", "session_cameras", "weather_change", "image_weather", "check_same_world", "main",
+    "add_arguments", "run",
 ]  # fmt: skip
 
 logger = logging.getLogger(__name__)
