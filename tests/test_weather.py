@@ -4,6 +4,7 @@ what it says, a world without them is version 3's, and ``calibrate.py`` builds i
 import json
 import subprocess
 import sys
+from dataclasses import asdict
 
 import numpy as np
 import pytest
@@ -11,6 +12,7 @@ from conftest import ROOT, run_cli
 from scipy.spatial import cKDTree
 
 from dglmapsparse import evaluate, sparsify, synth
+from dglmapsparse.io_utils import InputError
 
 sys.path.insert(0, str(ROOT / "experiments"))
 
@@ -171,6 +173,20 @@ def test_any_number_of_query_sessions_is_calm_by_default():
     assert conf.weather.change == () and conf.weather.repeatability == ()
     w = synth.make_world(conf, np.random.default_rng([5, 0]))
     assert synth.weather_change(w, conf, 5, 2) is None and detections(conf, w, 2) > 0
+
+
+def test_a_world_from_before_a_knob_is_still_the_same_world(tmp_path):
+    """A world.json written before a knob existed lacks its field; at the knob's neutral default it
+    is the same world and is reused, and any other difference is still refused."""
+    conf = synth.world_config("tiny")
+    info = dict(version=synth.WORLD_VERSION, preset="tiny", seed=3, config=json.loads(json.dumps(asdict(conf))))
+    del info["config"]["weather"]["image_share"], info["config"]["depth_noise"]
+    (tmp_path / "world.json").write_text(json.dumps(info))
+    synth.check_same_world(tmp_path, "tiny", 3)
+    with pytest.raises(InputError, match=r"differs from the one asked for \(config\)"):
+        synth.check_same_world(tmp_path, "tiny", 3, overrides={"weather": {"image_share": 0.5}})
+    with pytest.raises(InputError, match=r"\(seed\)"):
+        synth.check_same_world(tmp_path, "tiny", 4)
 
 
 @pytest.mark.parametrize(

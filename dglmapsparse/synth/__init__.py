@@ -105,11 +105,24 @@ def check_same_world(world_dir, preset, seed, config=None, overrides=None):
         version=WORLD_VERSION, preset=preset, seed=seed, config=asdict(world_config(preset, overrides, config))
     )
     asked = json.loads(json.dumps(asked))  # as world.json holds it: tuples become lists
+    if isinstance(info.get("config"), dict):  # a knob added since draws nothing at its default: as if given
+        info["config"] = _with_defaults(info["config"], json.loads(json.dumps(asdict(WorldConfig()))))
     differ = [k for k in asked if asked[k] != info.get(k)]
     if differ:
         raise InputError(
             info_file, f"this world differs from the one asked for ({', '.join(differ)}): use another --out"
         )
+
+
+def _with_defaults(stored, default):
+    """``stored`` with every key it lacks (at any depth) taken from ``default``."""
+    out = dict(stored)
+    for key, value in default.items():
+        if key not in out:
+            out[key] = value
+        elif isinstance(value, dict) and isinstance(out[key], dict) and key != "seasons":
+            out[key] = _with_defaults(out[key], value)
+    return out
 
 
 def main(preset="tiny", seed=0, out="data/synthetic", triangulate=False, overrides=None, config=None):
