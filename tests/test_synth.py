@@ -356,12 +356,13 @@ FROZEN = {
     # trajectories is as version 2 wrote it (FROZEN_TINY_FILES kept its digests). 2026-12-23: the
     # configs gained issue 36's knobs (weather, view_change, facade_repeat, depth_noise) at their
     # neutral values, which change no byte of any world (FROZEN_TINY_FILES unchanged, and
-    # tests/test_weather.py); hence new digests of the same worlds, at the same version
+    # tests/test_weather.py); hence new digests of the same worlds, at the same version. 2026-12-24:
+    # again for weather.image_share at 0, which draws nothing (tests/test_weather.py)
     "version": 3,
-    "small": "1da291ae7a272b28290b915338b5d1fa8637dd5e0817162b2264d38ae2d42838",
-    "tiny": "fcd3b63449d94eb5adc1046b39fa3b9bc17ec1f888aad4b1aaafad54cd8e121c",
-    "paper": "71bb76a761787e793ab55fae312b894199500f79d8ea0e7decb0e91859af4498",
-    "dense": "123fa26c0843596b487466dd99803ea543b525a47e703f8b7ef131331a5cc57d",  # world fixed 2026-12-18
+    "small": "e9084e09132fcd516cfd7a4de57690bcdb74eb2312b438858c6f86fd6fbdc032",
+    "tiny": "a9504ed64a1f46e44c7ec4346ee949af5fdbf6567bc8f66ca0944164fb6edaa1",
+    "paper": "5bf95752110f4691696dff9f59e06faa605f64d474474d6f52cd9234478a16cf",
+    "dense": "46bf1f7e93af4d81e2a84dd619162201d7a62abd1f95b97654e2b7fa96547d17",  # world fixed 2026-12-18
 }
 FROZEN_SLICES = {"small": 3, "tiny": 1, "paper": 1, "dense": 4}
 
