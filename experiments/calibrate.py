@@ -4,7 +4,7 @@
                                     [--street-length M] [--selection-seeds 0,1,2]
                                     [--random-fractions ...] [--ilp-fractions ...]
                                     [--ilp-max-nodes 1000] [--slices slice1] [--json FILE] [--runs DIR]
-                                    [--test-map camera|both] [--screen] [--oracle inliers|correspondences]
+                                    [--test-map camera|both] [--screen] [--oracle inliers|correspondences|verified]
     python experiments/calibrate.py --combine RUN [RUN ...] [--min-inliers N] [--oracle ...] [--json FILE]
 
 For each world seed it writes the world (``synth``, the preset with ``--world-config`` and, for a
@@ -30,9 +30,12 @@ run folders together (one per test slice, say, run as parallel processes with ``
 ``--oracle`` is what ILP(query) knows of the test queries. ``inliers`` (the default, version 3's
 study): their RANSAC inliers on the full map. ``correspondences``: every 2D-3D correspondence
 their localization posed, before RANSAC (the paper's "2D-3D matches"; docs/synthetic-world.md,
-"What ILP(query) is given"). Its selections are tagged ``ilp-query-corr-...`` and sit beside the
-others in a run folder, so a finished run gains them without a new world or localization of the
-sparse maps already made; ``--combine --oracle`` picks which ILP(query) row a report uses.
+"What ILP(query) is given"). ``verified``: the correspondences of the matches that pass each
+pair's two-view geometric verification (``localize --verified-out``), what kapture's COLMAP
+pipeline registers with. Their selections are tagged ``ilp-query-corr-...`` / ``ilp-query-gv-...``
+and sit beside the others in a run folder, so a finished run gains them without a new world or
+localization of the sparse maps already made; ``--combine --oracle`` picks which ILP(query) row a
+report uses.
 
 It also prints, per test slice, the *oracle ceiling*: the test-query inliers per kept keypoint of the
 points holding the most of them (what ILP(query) may select, knowing the test queries' inliers on
@@ -64,7 +67,12 @@ from dglmapsparse.io_utils import InputError, atomic_dir, to_json
 
 ROWS = ("random", "ilp-map", "ilp-query")
 KEYS = tuple(evaluate.THRESHOLDS)
-ORACLES = {"inliers": ("test", ""), "correspondences": ("test-matches", "-corr")}  # query set, selection tag
+# what ILP(query) may know: the graph's query set, its selections' tag, localize.main's argument writing it
+ORACLES = {
+    "inliers": ("test", "", None),
+    "correspondences": ("test-matches", "-corr", "correspondences_out"),
+    "verified": ("test-verified", "-gv", "verified_out"),
+}
 # budgets as fractions of a slice's map points: Random's #kpts follow its points, the ILPs keep
 # points seen more often, so their fractions reach lower; together they bracket the four sizes
 RANDOM_FRACTIONS = (0.006, 0.012, 0.02, 0.035, 0.06, 0.09)
@@ -123,17 +131,20 @@ def run_world(out, preset, seed, overrides, config, selection_seeds, conf, rando
             stage(
                 f"camera-1 map of {name}", sl, lambda: baselines.camera_slice(world / name, sl, "cam1", topk), timings
             )
-        pairs, posed = sl / "pairs_query_map.txt", out / "localized" / name / "test-matches"
-        queries = {"test": loc, **({"test-matches": posed} if oracle == "correspondences" else {})}
-        if "test-matches" in queries and loc.exists() and not posed.exists():  # a finished run, asked for more
+        pairs = sl / "pairs_query_map.txt"
+        query_set, _, argument = ORACLES[oracle]
+        posed = out / "localized" / name / query_set
+        extra = {argument: posed} if argument else {}
+        queries = {"test": loc, query_set: posed}
+        if extra and loc.exists() and not posed.exists():  # a finished run, asked for more
             again = out / "tmp" / name / "localized-again"
-            stage(f"localize {name} test queries: correspondences", posed,
-                  lambda: localize.main(sl / "map", sl / "query", pairs, again, sensors=["cam1"],
-                                        correspondences_out=posed), timings)  # fmt: skip
+            stage(f"localize {name} test queries: {oracle}", posed,
+                  lambda: localize.main(sl / "map", sl / "query", pairs, again, sensors=["cam1"], **extra),
+                  timings)  # fmt: skip
             shutil.rmtree(again, ignore_errors=True)  # its inliers are ``loc``'s: the same localization
         stage(f"localize {name} test queries", loc,
-              lambda: localize.main(sl / "map", sl / "query", pairs, loc, sensors=["cam1"],
-                                    correspondences_out=queries.get("test-matches")), timings)  # fmt: skip
+              lambda: localize.main(sl / "map", sl / "query", pairs, loc, sensors=["cam1"], **extra),
+              timings)  # fmt: skip
         if gdir.exists() and set(queries) - set(graph.load_meta(gdir)["queries"]):
             shutil.rmtree(gdir)  # built before this query set was asked for: the same graph, rebuilt
         stage(f"graph {name}", gdir, lambda: graph.main(sl / "map", gdir, queries, splits=["cam1=test"]),
@@ -148,17 +159,19 @@ def run_world(out, preset, seed, overrides, config, selection_seeds, conf, rando
         baselines.evaluate_slice(out, sl, name, gdir, ["ilp-map"], budgets(n, ilp_fractions), selection_seeds,
                                  conf, timings)  # fmt: skip
         baselines.evaluate_slice(out, sl, name, gdir, ["ilp-query"], budgets(n, ilp_fractions), selection_seeds,
-                                 conf, timings, queries=ORACLES[oracle][0], variant=ORACLES[oracle][1])  # fmt: skip
+                                 conf, timings, queries=query_set, variant=ORACLES[oracle][1])  # fmt: skip
     return ([] if screen else oracle_records(baselines.collect(out), oracle)), info, ceilings, full
 
 
 def oracle_records(records, oracle):
     """``records`` with the ILP(query) row of ``oracle`` only (its selections' tags say which)."""
-    want = oracle == "correspondences"
-    return [
-        r for r in records
-        if r["method"] != "ilp-query" or Path(r["eval"]).name.startswith("ilp-query-corr-") == want
-    ]  # fmt: skip
+    return [r for r in records if r["method"] != "ilp-query" or oracle_of(Path(r["eval"]).name) == oracle]
+
+
+def oracle_of(tag):
+    """The oracle an ILP(query) selection's tag (``ilp-query{variant}-BUDGET-sSEED``) was made on."""
+    return next((o for o, (_, variant, _) in ORACLES.items() if variant and tag.startswith(f"ilp-query{variant}-")),
+                "inliers")  # fmt: skip
 
 
 def cells(records):
@@ -323,7 +336,8 @@ if __name__ == "__main__":
         "--oracle",
         choices=sorted(ORACLES),
         default="inliers",
-        help="what ILP(query) selects on: the test queries' full-map inliers, or every correspondence posed",
+        help="what ILP(query) selects on: the test queries' full-map inliers, every correspondence posed, "
+        "or those of geometrically verified matches",
     )
     args = parser.parse_args()
     if not args.seeds and not args.combine:

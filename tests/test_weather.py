@@ -332,6 +332,17 @@ def test_calibrate_runs_the_three_baselines_on_a_world(tmp_path):
             ("inliers", "correspondences")]  # fmt: skip
     assert all(b.returncode == 0 for b in both) and line in both[0].stdout
     assert json.loads((tmp_path / "correspondences.json").read_text())["cells"]["ilp-query"] == cells_corr["ilp-query"]
+    # --oracle verified: the same, on the correspondences of geometrically verified matches
+    gv = calibrate_cli(args + ["--oracle", "verified", "--json", str(tmp_path / "gv.json")])
+    assert gv.returncode == 0, gv.stderr[-3000:]
+    redone = [x for x in gv.stdout.splitlines() if x.startswith("[") and x.endswith("] ...")]
+    assert redone and all(("ilp-query-gv-" in x or "verified" in x or "[graph" in x) for x in redone), redone
+    tags = sorted(p.stem for p in (run / "selections" / "slice0").glob("ilp-query-gv-*.json"))
+    info = json.loads((run / "selections" / "slice0" / f"{tags[0]}.json").read_text())["info"]
+    assert len(tags) == 2 and info["visibility"] == "queries test-verified"
+    cells_gv = json.loads((tmp_path / "gv.json").read_text())["seeds"]["4"]["cells"]
+    assert cells_gv["random"] == seed["cells"]["random"] and cells_gv["ilp-map"] == seed["cells"]["ilp-map"]
+    assert (run / "graphs" / "slice0" / "queries_test-verified.npz").is_file()
 
 
 def test_calibrate_screen_localizes_and_stops(tmp_path):

@@ -23,17 +23,19 @@ experiments/bench_localize.py and tests/test_poselib.py).
 
 ``dglmapsparse localize`` writes a *localized query kapture*: the queries, their estimated poses,
 ``reconstruction/observations.txt`` with each query's inlier 2D-3D matches (map point ids) and the
-query features — what ``graph --queries`` reads for labels and ILP(query).
+query features — what ``graph --queries`` reads for labels and ILP(query). ``--correspondences-out``
+and ``--verified-out`` write the same localization a second time with other observations: every
+correspondence posed to RANSAC, or those whose match survived the pair's two-view geometric
+verification (``verify``: the step kapture's COLMAP pipeline runs before registration).
 
 The parts: ``inputs`` (options, the map and the queries as the localizers read them, the
 ``Localization`` they return), ``rounding`` (error bounds, precisions, exact arithmetic), ``mnn``
-(exact mutual nearest neighbours), ``matching`` (the fast
-localizer's correspondences), ``ransac``
-(its PnP RANSACs), ``kapture_pipeline`` (the kapture localizer); here, ``localize`` and the
-command line. Every name is importable from ``dglmapsparse.localize``.
+(exact mutual nearest neighbours), ``matching`` (the fast localizer's correspondences), ``ransac``
+(its PnP RANSACs), ``verify`` (two-view verification of its pairs), ``kapture_pipeline`` (the
+kapture localizer); here, ``localize`` and the command line. Every name is importable from ``dglmapsparse.localize``.
 
 May import: devices, io_utils, kapture_io, pairs; within localize: inputs, rounding, mnn, matching, ransac,
-kapture_pipeline.
+verify, kapture_pipeline.
 """
 
 import argparse
@@ -65,9 +67,11 @@ from .matching import (
     Correspondences,
     MatchingInputs,
     correspondences,
+    deduplicate,
     first_unique,
     matching_inputs,
     mutual_matches,
+    pair_matches,
     reference_mutual_matches,
 )
 from .mnn import MatchStats, product_floor
@@ -82,12 +86,14 @@ from .ransac import (
     solver,
 )
 from .rounding import PRECISIONS
+from .verify import TwoViewConfig, verified_matches
 
 __all__ = [
     "LOCALIZERS", "OBSERVATIONS", "RANSACS", "Localization", "LocalizeConfig", "MapIndex", "Queries", "read_map",
     "read_queries",
     "kapture_inliers", "localize_kapture", "write_query_kapture", "Correspondences", "MatchingInputs",
-    "matching_inputs", "correspondences", "first_unique",
+    "matching_inputs", "correspondences", "deduplicate", "first_unique", "pair_matches", "TwoViewConfig",
+    "verified_matches",
     "mutual_matches", "reference_mutual_matches", "PRECISIONS", "MatchStats", "product_floor", "MIN_INLIERS",
     "POSELIB_MODELS", "SOLVERS", "estimate_poses", "poselib_solver", "poses_agree", "pycolmap_solver", "solver",
     "localize_fast", "localize", "write_localized", "main", "add_localizer_arguments", "add_arguments", "config",
@@ -95,15 +101,25 @@ __all__ = [
 ]  # fmt: skip
 
 
-def localize_fast(m: MapIndex, q: Queries, pairs, conf: LocalizeConfig) -> Localization:
+def localize_fast(m: MapIndex, q: Queries, pairs, conf: LocalizeConfig, verify=None) -> Localization:
     """The fast localizer: every query's correspondences (``matching``: exact mutual nearest
     neighbours, on torch's threads), then their RANSAC PnPs (``ransac``) on the worker threads. The
-    two phases do not overlap: RANSAC threads beside torch's slowed the products by half here."""
+    two phases do not overlap: RANSAC threads beside torch's slowed the products by half here.
+    With ``verify`` (a TwoViewConfig), also the correspondences of the verified matches
+    (``Localization.verified``); the poses are those of every correspondence either way."""
     import quaternion
 
     t0 = time.time()
     solve = solver(conf, q)  # before matching: a camera PoseLib lacks is an error, found at once
-    c = correspondences(m, q, pairs, conf)
+    x = matching_inputs(m, q, pairs)
+    pair, kp, row, stats = pair_matches(x, conf)
+    c = deduplicate(x, m, q, pair, kp, row, stats)
+    verified = None
+    if verify is not None:
+        ok = verified_matches(x, m, q, pair, kp, row, verify, conf.workers)
+        v = deduplicate(x, m, q, pair[ok], kp[ok], row[ok])
+        verified = {"query": v.query, "keypoint": v.keypoint, "point": v.point}
+    del x  # the descriptors, before RANSAC's threads
     t1 = time.time()
     results = estimate_poses(c, m, q, conf, solve)
     stats = c.stats
@@ -126,7 +142,7 @@ def localize_fast(m: MapIndex, q: Queries, pairs, conf: LocalizeConfig) -> Local
         "workers": worker_count(conf.workers), "device": resolve_device(conf.device),
     }  # fmt: skip
     posed = {"query": c.query, "keypoint": c.keypoint, "point": c.point}
-    return Localization(list(q.names), poses, n_matches, n_inliers, inliers, time.time() - t0, info, posed)
+    return Localization(list(q.names), poses, n_matches, n_inliers, inliers, time.time() - t0, info, posed, verified)
 
 
 def localize(
@@ -140,12 +156,15 @@ def localize(
     work=None,
     sensors=None,
     allow_unknown_pairs=False,
+    verify=None,
 ):
     """Localize the queries of ``query_dir`` on the kapture map ``map_dir``; returns a Localization.
     A pairs file naming more than a few images that neither kapture holds is refused unless
-    ``allow_unknown_pairs`` (see pairs.read_pairs)."""
+    ``allow_unknown_pairs`` (see pairs.read_pairs). ``verify``: see localize_fast (fast only)."""
     if localizer not in LOCALIZERS:
         raise InputError(localizer, f"unknown localizer; choose from {LOCALIZERS}")
+    if verify is not None and localizer != "fast":  # kapture's pycolmap script verifies nothing
+        raise InputError("--verified-out", "the fast localizer's output only (--localizer fast)")
     conf = conf or LocalizeConfig()
     m = read_map(map_dir)
     q = read_queries(query_dir, m.feature_types, keypoints, descriptors, sensors)
@@ -158,7 +177,7 @@ def localize(
     every_query = [name for _, _, name in kapture.flatten(q.kd.records_camera)]
     pairs = read_pairs(pairs_file, q.names, m.names, every_query + list(m.names), allow_unknown_pairs)
     if localizer == "fast":
-        return localize_fast(m, q, pairs, conf), m, q
+        return localize_fast(m, q, pairs, conf, verify), m, q
     if work is None:
         raise ValueError("the kapture localizer needs a work folder")
     return localize_kapture(m, q, pairs, Path(work), conf), m, q
@@ -166,8 +185,8 @@ def localize(
 
 def write_localized(out, loc: Localization, q: Queries, with_observations=True, kind="inliers"):
     """A localized query kapture: the queries, estimated poses and, as its observations, the inlier
-    2D-3D matches (``kind="inliers"``) or every correspondence posed to RANSAC
-    (``"correspondences"``, localized queries or not)."""
+    2D-3D matches (``kind="inliers"``), every correspondence posed to RANSAC (``"correspondences"``,
+    localized queries or not) or those of geometrically verified matches (``"verified"``)."""
     if kind not in OBSERVATIONS:
         raise InputError(kind, f"unknown observations; choose from {OBSERVATIONS}")
     base = kapture.Kapture(sensors=q.kd.sensors, rigs=q.kd.rigs, records_camera=q.kd.records_camera)
@@ -176,7 +195,7 @@ def write_localized(out, loc: Localization, q: Queries, with_observations=True, 
     for name, pose in loc.poses.items():
         base.trajectories[records[name]] = pose
     observations = None
-    matches = loc.inliers if kind == "inliers" else loc.correspondences
+    matches = getattr(loc, kind)
     if with_observations and matches is not None:
         observations = kapture.Observations()
         for qi, k, p in zip(*(matches[key].tolist() for key in ("query", "keypoint", "point"))):
@@ -189,20 +208,23 @@ def write_localized(out, loc: Localization, q: Queries, with_observations=True, 
 
 def main(
     map_dir, query_dir, pairs_file, out, localizer="fast", keypoints=None, descriptors=None, conf=None, sensors=None,
-    allow_unknown_pairs=False, correspondences_out=None,
+    allow_unknown_pairs=False, correspondences_out=None, verified_out=None,
 ):  # fmt: skip
-    """Localize and write ``out`` (inliers as observations); with ``correspondences_out``, also the
-    same localization with every posed correspondence as observations (one localization, two kaptures)."""
+    """Localize and write ``out`` (inliers as observations); with ``correspondences_out`` /
+    ``verified_out``, also the same localization with every posed correspondence / those of verified
+    matches (TwoViewConfig's COLMAP defaults) as observations (one localization, several kaptures)."""
+    verify = TwoViewConfig() if verified_out is not None else None
     with atomic_dir(out) as tmp:
         loc, _, q = localize(
             map_dir, query_dir, pairs_file, localizer, keypoints, descriptors, conf, tmp / "work", sensors,
-            allow_unknown_pairs,
+            allow_unknown_pairs, verify,
         )  # fmt: skip
         shutil.rmtree(tmp / "work", ignore_errors=True)
         write_localized(tmp, loc, q)
-        if correspondences_out is not None:
-            with atomic_dir(correspondences_out) as tmp_all:
-                write_localized(tmp_all, loc, q, kind="correspondences")
+        for kind, extra in (("correspondences", correspondences_out), ("verified", verified_out)):
+            if extra is not None:
+                with atomic_dir(extra) as tmp_extra:
+                    write_localized(tmp_extra, loc, q, kind=kind)
     how = localizer if localizer == "kapture" else f"{localizer}, {loc.info['ransac']} RANSAC"
     print(f"{out}: {len(loc.poses)}/{len(loc.names)} queries localized ({how}, {loc.seconds:.1f} s)")
     return loc
@@ -262,6 +284,11 @@ def add_arguments(parser: argparse.ArgumentParser):
         help="also write the same localization with every 2D-3D correspondence posed to RANSAC as its "
         "observations (one reading of the paper's ILP(query) input; docs/synthetic-world.md)",
     )
+    parser.add_argument(
+        "--verified-out",
+        help="also write it with the correspondences of matches that pass each pair's two-view geometric "
+        "verification (COLMAP's defaults: 15 inliers at 4 px) as its observations; fast localizer only",
+    )
 
 
 def config(args):
@@ -282,5 +309,5 @@ def run(args):
     sensors = args.query_sensors.split(",") if args.query_sensors else None
     main(
         args.map, args.query, args.pairs, args.out, args.localizer, args.keypoints, args.descriptors, conf, sensors,
-        args.allow_unknown_pairs, args.correspondences_out,
+        args.allow_unknown_pairs, args.correspondences_out, args.verified_out,
     )  # fmt: skip

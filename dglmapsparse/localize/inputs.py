@@ -31,7 +31,7 @@ from ..kapture_io import (
 )
 
 LOCALIZERS = ("fast", "kapture")
-OBSERVATIONS = ("inliers", "correspondences")  # what a localized query kapture stores as observations
+OBSERVATIONS = ("inliers", "correspondences", "verified")  # what a localized query kapture stores as observations
 RANSACS = ("pycolmap", "poselib")  # the fast localizer's PnP RANSAC; kapture's pipeline is pycolmap's
 
 
@@ -61,6 +61,7 @@ class Localization:
     seconds: float = 0.0
     info: dict = field(default_factory=dict)
     correspondences: Optional[dict] = None  # the same arrays of every 2D-3D match posed to RANSAC
+    verified: Optional[dict] = None  # those of matches that passed two-view verification (fast, on demand)
 
 
 @dataclass
@@ -96,27 +97,28 @@ def read_map(map_dir) -> MapIndex:
 
 def _read_map_features(m: MapIndex, images):
     """Every keypoint the map holds for ``images`` (not only observing ones, as kapture matches
-    them all), with the point each observes (-1: none)."""
+    them all): descriptors, the point each observes (-1: none), and pixels."""
     kconf = m.kd.keypoints[m.feature_types[0]]
     dconf = m.kd.descriptors[m.feature_types[1]]
     bounds = np.searchsorted(m.obs_image, np.arange(len(m.names) + 1))
-    descs, points = [], []
+    descs, points, pixels = [], [], []
     for i in images:
         name = m.names[i]
         if name not in kconf:  # no keypoints, and no observations (read_map checked)
             descs.append(np.zeros((0, dconf.dsize), np.float32)), points.append(np.zeros(0, np.int64))
+            pixels.append(np.zeros((0, 2), np.float64))
             continue
         path = get_descriptors_fullpath(m.feature_types[1], str(m.path), name)
         kp_path = get_keypoints_fullpath(m.feature_types[0], str(m.path), name)
-        d = read_image_features(kp_path, path, kconf, dconf, name)[1]
+        k, d = read_image_features(kp_path, path, kconf, dconf, name)
         check_range(d, np.float32, path)
         d = np.asarray(d, dtype=np.float32)
         p = np.full(len(d), -1, dtype=np.int64)
         lo, hi = bounds[i], bounds[i + 1]
         check_observed_keypoints(m.path, name, m.obs_keypoint[lo:hi], len(d), kp_path)
         p[m.obs_keypoint[lo:hi]] = m.obs_point[lo:hi]
-        descs.append(d), points.append(p)
-    return descs, points
+        descs.append(d), points.append(p), pixels.append(np.asarray(k[:, :2], dtype=np.float64))
+    return descs, points, pixels
 
 
 @dataclass

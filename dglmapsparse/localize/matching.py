@@ -112,7 +112,7 @@ class Correspondences:
 class MatchingInputs:
     """What matching reads: every paired image's descriptors stacked (image i's rows
     ``start[i]:start[i + 1]``), the point each map keypoint observes (-1: none), the query
-    keypoints' pixels, and the pairs (query, map image among the paired ones, rank in the pairs file)."""
+    keypoints' pixels (both sides), and the pairs (query, map image among the paired ones, rank in the pairs file)."""
 
     q_desc: np.ndarray
     q_start: np.ndarray
@@ -120,6 +120,7 @@ class MatchingInputs:
     m_desc: np.ndarray
     m_start: np.ndarray
     m_point: np.ndarray
+    m_xy: np.ndarray  # the map keypoints' pixels, rows as m_desc's
     pair_q: np.ndarray
     pair_m: np.ndarray  # index into the map's images
     pair_m_local: np.ndarray  # index into the paired images (m_start)
@@ -135,7 +136,7 @@ def matching_inputs(m: MapIndex, q: Queries, pairs) -> MatchingInputs:
     pair_q, pair_m, rank = (np.asarray(a, dtype=np.int64) for a in (pair_q, pair_m, rank))
     # only the map images some query is paired with are read; pair_m_local indexes them
     paired, pair_m_local = np.unique(pair_m, return_inverse=True)
-    m_desc, m_point = _read_map_features(m, paired)
+    m_desc, m_point, m_xy = _read_map_features(m, paired)
     m_start = _stack([len(d) for d in m_desc])
     q_xy, q_desc = _read_query_features(q)
     q_start = _stack([len(d) for d in q_desc])
@@ -144,12 +145,12 @@ def matching_inputs(m: MapIndex, q: Queries, pairs) -> MatchingInputs:
     # descriptors, which would otherwise be held twice
     q_desc, m_desc, m_point = np.concatenate(q_desc), np.concatenate(m_desc), np.concatenate(m_point)
     keep = (pair_q[has_data], pair_m[has_data], pair_m_local[has_data], rank[has_data])
-    return MatchingInputs(q_desc, q_start, q_xy, m_desc, m_start, m_point, *keep)
+    return MatchingInputs(q_desc, q_start, q_xy, m_desc, m_start, m_point, np.concatenate(m_xy), *keep)
 
 
-def correspondences(m: MapIndex, q: Queries, pairs, conf: LocalizeConfig) -> Correspondences:
-    """Every query's deduplicated 2D-3D correspondences."""
-    x = matching_inputs(m, q, pairs)
+def pair_matches(x: MatchingInputs, conf: LocalizeConfig):
+    """Every pair's mutual nearest neighbours as (pair index, query keypoint, map row of ``x.m_desc``)
+    arrays, and the matching's MatchStats."""
     stats = MatchStats()
     with torch_threads(conf.workers):
         if conf.matcher == "reference":  # the yardstick: pairs with keypoints on both sides already
@@ -162,7 +163,12 @@ def correspondences(m: MapIndex, q: Queries, pairs, conf: LocalizeConfig) -> Cor
                 x.q_desc, x.q_start, x.m_desc, x.m_start, x.pair_q, x.pair_m_local, conf.precision,
                 resolve_device(conf.device), stats,
             )  # fmt: skip
-    pair, kp, row = matches[:, 0], matches[:, 1], matches[:, 2]
+    return matches[:, 0], matches[:, 1], matches[:, 2], stats
+
+
+def deduplicate(x: MatchingInputs, m: MapIndex, q: Queries, pair, kp, row, stats=None) -> Correspondences:
+    """The 2D-3D correspondences of the matches (``pair_matches``'s arrays, or a subset of them),
+    deduplicated as kapture-localization's get_correspondences does."""
     point = x.m_point[row]
     seen = point >= 0  # a match to a keypoint observing no point gives no 2D-3D correspondence
     pair, kp, row, point = pair[seen], kp[seen], row[seen], point[seen]
@@ -177,3 +183,10 @@ def correspondences(m: MapIndex, q: Queries, pairs, conf: LocalizeConfig) -> Cor
     query, kp, point = query[keep], kp[keep], point[keep]
     bounds = np.searchsorted(query, np.arange(len(q.names) + 1))
     return Correspondences(query, kp, point, bounds, x.q_xy, stats)
+
+
+def correspondences(m: MapIndex, q: Queries, pairs, conf: LocalizeConfig) -> Correspondences:
+    """Every query's deduplicated 2D-3D correspondences."""
+    x = matching_inputs(m, q, pairs)
+    pair, kp, row, stats = pair_matches(x, conf)
+    return deduplicate(x, m, q, pair, kp, row, stats)

@@ -31,7 +31,7 @@ def _colmap_camera(sensor):
     )
 
 
-def _poselib_camera(sensor):
+def poselib_camera(sensor):
     """The query camera as PoseLib's camera dict: COLMAP's model name and parameters, as kapture
     gives them to pycolmap (PoseLib's models are COLMAP's, with the same parameter order)."""
     from kapture.converter.colmap.cameras import CAMERA_MODEL_NAME_ID, get_colmap_camera
@@ -80,7 +80,7 @@ def poselib_solver(conf: LocalizeConfig, sensors):
         "dyn_num_trials_mult": 3.0,  # COLMAP's dyn_num_trials_multiplier
     }
     bundle_opt = {"loss_type": "CAUCHY", "loss_scale": 1.0}
-    cameras = {s: _poselib_camera(sensors[s]) for s in sensors}
+    cameras = {s: poselib_camera(sensors[s]) for s in sensors}
 
     def solve(xy, xyz, sensor):
         pose, info = poselib.estimate_absolute_pose(xy, xyz, cameras[sensor], ransac_opt, bundle_opt)
