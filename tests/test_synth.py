@@ -357,12 +357,12 @@ FROZEN = {
     # configs gained issue 36's knobs (weather, view_change, facade_repeat, depth_noise) at their
     # neutral values, which change no byte of any world (FROZEN_TINY_FILES unchanged, and
     # tests/test_weather.py); hence new digests of the same worlds, at the same version. 2026-12-24:
-    # again for weather.image_share at 0, which draws nothing (tests/test_weather.py)
+    # again for weather.image_share and weather.point_spread at 0, which draw nothing (tests/test_weather.py)
     "version": 3,
-    "small": "e9084e09132fcd516cfd7a4de57690bcdb74eb2312b438858c6f86fd6fbdc032",
-    "tiny": "a9504ed64a1f46e44c7ec4346ee949af5fdbf6567bc8f66ca0944164fb6edaa1",
-    "paper": "5bf95752110f4691696dff9f59e06faa605f64d474474d6f52cd9234478a16cf",
-    "dense": "46bf1f7e93af4d81e2a84dd619162201d7a62abd1f95b97654e2b7fa96547d17",  # world fixed 2026-12-18
+    "small": "7ceda6d4af05cd15cdf421a527c4419371c69ccf6405c317beb539a5af203cc1",
+    "tiny": "243412cd6314f5c69af802b9847a35acaaef57053421b71b390e5e93add5c12b",
+    "paper": "79f45b1e33679b71d0a3723054c3b346fb6c315aa6d52f79a6769206fd688af7",
+    "dense": "50b9317810987eaebff9764405530b40caea03f8076d22c0b6db1402f33b1fdc",  # world fixed 2026-12-18
 }
 FROZEN_SLICES = {"small": 3, "tiny": 1, "paper": 1, "dense": 4}
 

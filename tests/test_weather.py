@@ -175,12 +175,37 @@ def test_any_number_of_query_sessions_is_calm_by_default():
     assert synth.weather_change(w, conf, 5, 2) is None and detections(conf, w, 2) > 0
 
 
+def test_point_spread_varies_each_points_change_per_session():
+    """``point_spread``: within a session, points of one class change by different amounts, and a
+    point's amount is drawn anew per session; the mean square is kept, and at 0 nothing is drawn."""
+    change = [0.0, 0.0, 1.0, 1.0, 0.0, 0.0]
+    conf0, w = world({"weather": {"change": change}})
+    conf1, _ = world({"weather": {"change": change, "point_spread": 0.8}})
+    facade = w.cls == synth.FACADE
+    norms = {
+        (c, s): np.linalg.norm(synth.weather_change(w, conf, 5, N_MAP + s), axis=1)[facade]
+        for c, conf in ((0, conf0), (1, conf1)) for s in (2, 3)
+    }  # fmt: skip
+    # without spread every facade changes alike (the drawn direction's norm aside); with it, a
+    # log-normal factor of sd 0.8 spreads them, its log's mean -0.8² so that its mean square is 1
+    factor = np.log(norms[1, 2] / norms[0, 2])
+    assert np.std(factor) == pytest.approx(0.8, abs=0.03) and np.mean(factor) == pytest.approx(-0.64, abs=0.04)
+    # a point's factor in one session says nothing of the next
+    assert abs(np.corrcoef(np.log(norms[1, 2] / norms[0, 2]), np.log(norms[1, 3] / norms[0, 3]))[0, 1]) < 0.2
+    # the per-image share carries the point's factor too
+    conf_i, _ = world({"weather": {"change": change, "point_spread": 0.8, "image_share": 0.5}})
+    ids = np.flatnonzero(facade)
+    own = np.linalg.norm(synth.image_weather(w, ids, conf_i, 5, N_MAP + 2, 1), axis=1)
+    assert np.corrcoef(np.log(own), np.log(norms[1, 2]))[0, 1] > 0.8
+
+
 def test_a_world_from_before_a_knob_is_still_the_same_world(tmp_path):
     """A world.json written before a knob existed lacks its field; at the knob's neutral default it
     is the same world and is reused, and any other difference is still refused."""
     conf = synth.world_config("tiny")
     info = dict(version=synth.WORLD_VERSION, preset="tiny", seed=3, config=json.loads(json.dumps(asdict(conf))))
-    del info["config"]["weather"]["image_share"], info["config"]["depth_noise"]
+    del info["config"]["weather"]["image_share"], info["config"]["weather"]["point_spread"]
+    del info["config"]["depth_noise"]
     (tmp_path / "world.json").write_text(json.dumps(info))
     synth.check_same_world(tmp_path, "tiny", 3)
     with pytest.raises(InputError, match=r"differs from the one asked for \(config\)"):
@@ -196,6 +221,7 @@ def test_a_world_from_before_a_knob_is_still_the_same_world(tmp_path):
         ({"weather": {"repeatability": [-1, 1, 1, 1, 1, 1]}}, "must be >= 0"),
         ({"weather": {"saliency_change": 1.5}}, "saliency_change and weather.image_share in [0, 1]"),
         ({"weather": {"image_share": -0.1}}, "weather.image_share in [0, 1]"),
+        ({"weather": {"point_spread": -0.5}}, "weather.point_spread, depth_noise and view_change must be >= 0"),
         ({"weather": {"class_change": {"tree": 1.0}}}, "weather.class_change.tree: unknown key"),
         ({"view_scale_deg": 0}, "view_scale_deg must be > 0"),
     ],

@@ -100,6 +100,10 @@ class Weather:
     a query detects. ``image_share``: the share of the change's variance drawn anew in every query
     image (exposure, blur, wet glass, the sun's glint from that very spot) rather than once per
     session, so that a point matched by one query says less about the next; its norm is kept.
+    ``point_spread``: the log-normal spread of one point's change around its class's in a session
+    (snow settles on ledges and not on walls, rain darkens stone and not glass), drawn anew per
+    session with its mean square kept, so that a point that matches well in one query session
+    may not in the next.
     Empty tuples and zero (the defaults, for any number of query sessions): version 3's query side."""
 
     change: Tuple[float, ...] = ()  # empty: no change in any session
@@ -109,6 +113,7 @@ class Weather:
     repeatability: Tuple[float, ...] = ()  # empty: 1 in every session
     saliency_change: float = 0.0
     image_share: float = 0.0
+    point_spread: float = 0.0
 
 
 @dataclass
@@ -274,11 +279,14 @@ def check(conf: WorldConfig, source) -> WorldConfig:
         or min(w.repeatability, default=1) < 0
         or not 0 <= w.saliency_change <= 1
         or not 0 <= w.image_share <= 1
+        or w.point_spread < 0
         or conf.depth_noise < 0
         or conf.view_change < 0
     ):
-        raise InputError(source, "weather.change, weather.repeatability, depth_noise and view_change must be >= 0, "
-                         "weather.saliency_change and weather.image_share in [0, 1]")  # fmt: skip
+        raise InputError(
+            source, "weather.change, weather.repeatability, weather.point_spread, depth_noise and view_change must "
+            "be >= 0, weather.saliency_change and weather.image_share in [0, 1]",
+        )  # fmt: skip
     if not 0 <= conf.facade_repeat <= 1 or conf.facade_period <= 0 or conf.repeat_spread < 0:
         raise InputError(source, "facade_repeat must lie in [0, 1], facade_period be > 0, repeat_spread >= 0")
     if conf.view_scale_deg <= 0:

@@ -314,13 +314,23 @@ def weather_change(world, conf: WorldConfig, seed, session):
         return None
     if conf.weather.image_share == 1:
         return None
-    scale = _weather_scale(world, conf, k, np.arange(len(world.cls))) * np.sqrt(1 - conf.weather.image_share)
+    ids = np.arange(len(world.cls))
+    scale = _weather_scale(world, conf, seed, session, ids) * np.sqrt(1 - conf.weather.image_share)
     direction = np.random.default_rng([seed, 29, session]).standard_normal((len(world.cls), DIM), dtype=np.float32)
     return direction * (scale / np.sqrt(DIM)).astype(np.float32)[:, None]
 
 
-def _weather_scale(world, conf: WorldConfig, k, ids):
-    return conf.weather.change[k] * np.array([conf.weather.class_change[c] for c in CLASSES])[world.cls[ids]]
+def _weather_scale(world, conf: WorldConfig, seed, session, ids):
+    """The norm of the points ``ids``' change in this query session: its class's, times the point's
+    own log-normal factor (``point_spread``; E[factor²] = 1), drawn for every point of the world so
+    that a point's factor does not depend on which ids are asked for."""
+    k = session - len(conf.map_seasons)
+    scale = conf.weather.change[k] * np.array([conf.weather.class_change[c] for c in CLASSES])[world.cls[ids]]
+    sigma = conf.weather.point_spread
+    if sigma > 0:
+        z = np.random.default_rng([seed, 37, session]).standard_normal(len(world.cls))[ids]
+        scale = scale * np.exp(sigma * z - sigma**2)
+    return scale
 
 
 def image_weather(world, ids, conf: WorldConfig, seed, session, frame):
@@ -329,7 +339,7 @@ def image_weather(world, ids, conf: WorldConfig, seed, session, frame):
     k = session - len(conf.map_seasons)
     if k < 0 or not conf.weather.change or conf.weather.change[k] == 0 or conf.weather.image_share == 0:
         return None
-    scale = _weather_scale(world, conf, k, ids) * np.sqrt(conf.weather.image_share)
+    scale = _weather_scale(world, conf, seed, session, ids) * np.sqrt(conf.weather.image_share)
     direction = np.random.default_rng([seed, 31, session, frame]).standard_normal((len(ids), DIM), dtype=np.float32)
     return direction * (scale / np.sqrt(DIM)).astype(np.float32)[:, None]
 
