@@ -145,6 +145,10 @@ def run_world(out, preset, seed, overrides, config, selection_seeds, conf, rando
         stage(f"localize {name} test queries", loc,
               lambda: localize.main(sl / "map", sl / "query", pairs, loc, sensors=["cam1"], **extra),
               timings)  # fmt: skip
+        # every oracle's query set this run folder holds, so that asking for another oracle later
+        # rebuilds the graph once, not at each switch
+        queries.update({q: out / "localized" / name / q for q, _, _ in ORACLES.values()
+                        if (out / "localized" / name / q).exists()})  # fmt: skip
         if gdir.exists() and set(queries) - set(graph.load_meta(gdir)["queries"]):
             shutil.rmtree(gdir)  # built before this query set was asked for: the same graph, rebuilt
         stage(f"graph {name}", gdir, lambda: graph.main(sl / "map", gdir, queries, splits=["cam1=test"]),

@@ -368,7 +368,8 @@ def test_calibrate_runs_the_three_baselines_on_a_world(tmp_path):
     assert len(tags) == 2 and info["visibility"] == "queries test-verified"
     cells_gv = json.loads((tmp_path / "gv.json").read_text())["seeds"]["4"]["cells"]
     assert cells_gv["random"] == seed["cells"]["random"] and cells_gv["ilp-map"] == seed["cells"]["ilp-map"]
-    assert (run / "graphs" / "slice0" / "queries_test-verified.npz").is_file()
+    # the graph, rebuilt for the new query set, keeps the one it had: a later switch rebuilds nothing
+    assert all((run / "graphs" / "slice0" / f"queries_{q}.npz").is_file() for q in ("test-verified", "test-matches"))
 
 
 def test_calibrate_screen_localizes_and_stops(tmp_path):
