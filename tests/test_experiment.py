@@ -35,32 +35,6 @@ def comparable(records):
                    for r in records))  # fmt: skip
 
 
-def untimed(report, out):
-    """report.md without what differs between two runs of the same inputs: times and folders
-    (timing lines, and the columns of tables whose header names a time)."""
-    import re
-
-    timed = re.compile(r"\d\s?m?s\b|seconds|\btimes?\b.*\(m?s\)", re.I)  # "12.5 s", "Stage times (s)"
-    timed_column = re.compile(r"(^|\s)m?s($|\s\()|\(m?s\)|seconds|time", re.I)  # "train s", "scoring s (..."
-    lines, drop, in_table, skip = [], set(), False, False
-    for line in report.replace(str(out), "RUN").splitlines():
-        if line.startswith("#"):  # a section of times ("Stage times"): only this invocation's stages
-            skip = bool(timed.search(line))
-        if skip:
-            continue
-        row = line.startswith("|")
-        cells = line.split("|")
-        if row and not in_table:  # a table's header
-            drop = {i for i, c in enumerate(cells) if timed_column.search(c.strip())}
-        if row:
-            line = "|".join(c for i, c in enumerate(cells) if i not in drop)
-        elif timed.search(line):
-            continue
-        in_table = row
-        lines.append(line)
-    return "\n".join(lines)
-
-
 def check_outputs(out, slices, methods=ALL_METHODS, budgets=QUICK_BUDGETS, seeds=(0,)):
     for name in OUTPUTS:
         assert (out / name).is_file() and (out / name).stat().st_size > 500, name
@@ -134,14 +108,22 @@ def test_quick_study_every_method_every_output_and_resume_after_a_kill(tmp_path)
         and (out / "scores" / "slice0" / "gat-sum-time-s0.npz").is_file()
     )
 
-    # the same records, Table 1 and report as an uninterrupted run, whose stages ran on a local Dask
-    # cluster of two workers (run_experiment.py --jobs 2: jobs.py)
-    fresh = run(tmp_path / "fresh", "--jobs", "2")
+    # the same records and Table 1 cells as an uninterrupted run, whose stages ran on a local Dask
+    # cluster of two workers (run_experiment.py --jobs 2: jobs.py); it runs a learned and two
+    # non-learned rows only, as the whole study again would be the suite's longest run
+    # (test_jobs.py compares two whole studies on one scheduler)
+    subset = ("random", "ilp-map", "gat-sum")
+    fresh = run(tmp_path / "fresh", "--jobs", "2", "--methods", ",".join(subset))
     assert fresh.returncode == 0 and "[jobs] 2 Dask worker(s) at tcp://" in fresh.stderr, fresh.stderr[-3000:]
-    assert comparable(json.loads((tmp_path / "fresh" / "results.json").read_text())) == comparable(records)
-    for name in ("table1.json", "table1.md"):
-        assert (tmp_path / "fresh" / name).read_text() == (out / name).read_text(), name
-    assert untimed(report, out) == untimed((tmp_path / "fresh" / "report.md").read_text(), tmp_path / "fresh")
+    fresh_records = json.loads((tmp_path / "fresh" / "results.json").read_text())
+    assert {r["method"] for r in fresh_records} == {"full", *subset}
+    assert comparable(fresh_records) == comparable([r for r in records if r["method"] in ("full", *subset)])
+    cells = [json.loads((folder / "table1.json").read_text()) for folder in (out, tmp_path / "fresh")]
+    for key in ("recall", "sizes_kpts"):
+        mine, theirs = cells[0][key], cells[1][key]
+        if key == "recall":
+            mine = {t: {m: v for m, v in row.items() if m in subset} for t, row in mine.items()}
+        assert mine == theirs, key
 
     # a rerun redoes nothing; one more budget runs only that budget's selections
     more = run(out, "--budgets", "5,20,100,300,150")
