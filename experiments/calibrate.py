@@ -132,7 +132,7 @@ def run_world(out, preset, seed, overrides, config, selection_seeds, conf, rando
                 f"camera-1 map of {name}", sl, lambda: baselines.camera_slice(world / name, sl, "cam1", topk), timings
             )
         pairs = sl / "pairs_query_map.txt"
-        query_set, _, argument = ORACLES[oracle]
+        query_set, variant, argument = ORACLES[oracle]
         posed = out / "localized" / name / query_set
         extra = {argument: posed} if argument else {}
         queries = {"test": loc, query_set: posed}
@@ -163,7 +163,7 @@ def run_world(out, preset, seed, overrides, config, selection_seeds, conf, rando
         baselines.evaluate_slice(out, sl, name, gdir, ["ilp-map"], budgets(n, ilp_fractions), selection_seeds,
                                  conf, timings)  # fmt: skip
         baselines.evaluate_slice(out, sl, name, gdir, ["ilp-query"], budgets(n, ilp_fractions), selection_seeds,
-                                 conf, timings, queries=query_set, variant=ORACLES[oracle][1])  # fmt: skip
+                                 conf, timings, queries=query_set, variant=variant)  # fmt: skip
     return ([] if screen else oracle_records(baselines.collect(out), oracle)), info, ceilings, full
 
 

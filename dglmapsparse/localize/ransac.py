@@ -32,8 +32,9 @@ def _colmap_camera(sensor):
 
 
 def poselib_camera(sensor):
-    """The query camera as PoseLib's camera dict: COLMAP's model name and parameters, as kapture
-    gives them to pycolmap (PoseLib's models are COLMAP's, with the same parameter order)."""
+    """A camera (a query's, or a map image's for verification) as PoseLib's camera dict: COLMAP's
+    model name and parameters, as kapture gives them to pycolmap (PoseLib's models are COLMAP's,
+    with the same parameter order)."""
     from kapture.converter.colmap.cameras import CAMERA_MODEL_NAME_ID, get_colmap_camera
 
     model_id, width, height, params, _ = get_colmap_camera(sensor)

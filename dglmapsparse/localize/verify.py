@@ -6,7 +6,8 @@ The relative pose is PoseLib's 5-point LO-RANSAC on both calibrated cameras with
 options. COLMAP also fits F and H and picks among the three; pycolmap's
 estimate_calibrated_two_view_geometry, which does so, takes 1.2 s for a pair of 500 matches, 40 min
 for one paper-density slice's localization (docs/synthetic-world.md). tests/test_verify.py checks
-that both keep and drop the same pairs.
+that where COLMAP verifies a pair on E both keep it, with the same inliers; COLMAP may also accept
+a thin pair on F, which E alone does not.
 
 May import: devices, localize.inputs, localize.matching, localize.ransac.
 """
@@ -47,18 +48,14 @@ def verified_matches(x: MatchingInputs, m: MapIndex, q: Queries, pair, kp, row, 
         "success_prob": float(conf.confidence),
     }
     map_sensor = {name: sensor for _, sensor, name in kapture.flatten(m.kd.records_camera)}
-    cameras = {}
-
-    def camera(kd, sensor):
-        if (id(kd), sensor) not in cameras:
-            cameras[id(kd), sensor] = poselib_camera(kd.sensors[sensor])
-        return cameras[id(kd), sensor]
-
+    # every camera is read here, so that one PoseLib lacks is refused before any RANSAC
+    query_cameras = {s: poselib_camera(q.kd.sensors[s]) for s in set(q.sensors)}
+    map_cameras = {s: poselib_camera(m.kd.sensors[s]) for s in set(map_sensor[m.names[j]] for j in x.pair_m)}
     order = np.argsort(pair, kind="stable")
     bounds = np.searchsorted(pair[order], np.arange(len(x.pair_q) + 1))
     pair_cameras = [
-        (camera(q.kd, q.sensors[i]), camera(m.kd, map_sensor[m.names[j]])) for i, j in zip(x.pair_q, x.pair_m)
-    ]  # cameras are read here, so that one PoseLib lacks is refused before any RANSAC
+        (query_cameras[q.sensors[i]], map_cameras[map_sensor[m.names[j]]]) for i, j in zip(x.pair_q, x.pair_m)
+    ]
 
     def verify(p):
         rows = order[bounds[p] : bounds[p + 1]]

@@ -328,9 +328,15 @@ def _weather_scale(world, conf: WorldConfig, seed, session, ids):
     scale = conf.weather.change[k] * np.array([conf.weather.class_change[c] for c in CLASSES])[world.cls[ids]]
     sigma = conf.weather.point_spread
     if sigma > 0:
-        z = np.random.default_rng([seed, 37, session]).standard_normal(len(world.cls))[ids]
-        scale = scale * np.exp(sigma * z - sigma**2)
+        scale = scale * np.exp(sigma * _point_draws(seed, session, len(world.cls))[ids] - sigma**2)
     return scale
+
+
+@functools.lru_cache(maxsize=2)
+def _point_draws(seed, session, n):
+    """Every point's standard normal draw for ``point_spread`` in one session, drawn once: each
+    query image of the session asks for its points' factors (image_weather)."""
+    return np.random.default_rng([seed, 37, session]).standard_normal(n)
 
 
 def image_weather(world, ids, conf: WorldConfig, seed, session, frame):
