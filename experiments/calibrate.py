@@ -6,6 +6,7 @@
                                     [--ilp-max-nodes 1000] [--slices slice1] [--json FILE] [--runs DIR]
                                     [--test-map camera|both] [--screen] [--oracle inliers|correspondences|verified]
     python experiments/calibrate.py --combine RUN [RUN ...] [--min-inliers N] [--oracle ...] [--json FILE]
+                                    [--versus RUN [RUN ...]]
 
 For each world seed it writes the world (``synth``, the preset with ``--world-config`` and, for a
 quicker search, a shorter street: fewer images per slice at the same density per image), and on
@@ -25,7 +26,10 @@ the smallest size, (0.25 m, 2°), against the paper's, and the world's map-side 
 (keypoints per map image, observations per point, the descriptor probe). ``--json FILE`` also
 writes them. Every finished stage is reused (``runs/calibrate-...``). ``--combine`` reports finished
 run folders together (one per test slice, say, run as parallel processes with ``--slices``);
-``--min-inliers N`` rescores them as if registration needed N RANSAC inliers.
+``--min-inliers N`` rescores them as if registration needed N RANSAC inliers. ``--versus`` compares
+them cell by cell with other run folders (a smaller calibration world against the full size, say):
+each cell's difference beside its standard error, read from the test slices' spread (each slice is
+its own street, an independent draw of the world), and how many of the 36 differ by more than two.
 
 ``--oracle`` is what ILP(query) knows of the test queries. ``inliers`` (the default, version 3's
 study): their RANSAC inliers on the full map. ``correspondences``: every 2D-3D correspondence
@@ -275,6 +279,40 @@ def together(records, title, paper):
     return dict(at=at, cells=measured, figures=fig)
 
 
+def slice_noise(records):
+    """{row: (sizes, thresholds)} standard error of each cell of ``records``' mean over its test
+    slices, from the slices' own cells (each slice its own street); None below two slices."""
+    per = []
+    for name in sorted({r["slice"] for r in records}):
+        mine = [r for r in records if r["slice"] == name]
+        if {"full", *ROWS} <= {r["method"] for r in mine}:
+            per.append(cells(mine)[1])
+    if len(per) < 2:
+        return None
+    return {row: np.std([p[row] for p in per], axis=0, ddof=1) / np.sqrt(len(per)) for row in ROWS}
+
+
+def versus(records, other, title):
+    """Print and return ``records``' cells minus ``other``'s, with the standard error of each
+    difference and the number of the 36 cells that differ by more than two of them."""
+    (at, mine), (_, theirs) = cells(records), cells(other)
+    noise = [slice_noise(records), slice_noise(other)]
+    diff = {row: mine[row] - theirs[row] for row in ROWS}
+    se = None if None in noise else {row: np.hypot(noise[0][row], noise[1][row]) for row in ROWS}
+    lines = [title, "| row | #kpts | " + " | ".join(f"{k}: difference (s.e.)" for k in KEYS) + " |", "|---" * 5 + "|"]
+    for row in ROWS:
+        for i in range(len(at)):
+            vals = [f"{diff[row][i, j]:+.3f}" + (f" ({se[row][i, j]:.3f})" if se else "") for j in range(len(KEYS))]
+            lines.append(f"| {row} | {int(at[i]):,} | " + " | ".join(vals) + " |")
+    d = np.stack([diff[row] for row in ROWS])
+    beyond = None if se is None else int(np.sum(np.abs(d) > 2 * np.stack([se[row] for row in ROWS])))
+    lines.append(f"mean absolute difference {np.nanmean(np.abs(d)):.3f}, largest {np.nanmax(np.abs(d)):.3f}; "
+                 + ("standard errors need two test slices on each side" if se is None else
+                    f"{beyond} of 36 cells differ by more than two standard errors"))  # fmt: skip
+    print("\n".join(lines))
+    return dict(difference=diff, standard_error=se, beyond_two_se=beyond)
+
+
 def rescored(record, min_inliers):
     """``record`` with its recall as if a query registered only with ``min_inliers`` inliers (read
     from its evaluation's per-query results, so nothing is localized again)."""
@@ -284,11 +322,8 @@ def rescored(record, min_inliers):
     return dict(record, recall=evaluate.registered_recall(json.loads(path.read_text())["queries"], min_inliers))
 
 
-def combine(runs, json_out=None, min_inliers=None, oracle="inliers"):
-    """The cells, figures and goals of finished run folders' records together: e.g. one run per
-    test slice (``--slices``), run as parallel processes. With ``min_inliers``, every recall is
-    rescored as if registration needed that many inliers (COLMAP's image_registrator's rule)."""
-    paper, records = table1.read_paper(), []
+def read_runs(runs, oracle):
+    records = []
     for run in map(Path, runs):
         path = run / "results.json"
         if not path.is_file():
@@ -297,13 +332,27 @@ def combine(runs, json_out=None, min_inliers=None, oracle="inliers"):
         if not any(r["method"] == "ilp-query" for r in mine) and any(r["method"] == "ilp-map" for r in mine):
             raise InputError(path, f"no ILP(query) records on the {oracle} oracle: run it with --oracle {oracle}")
         records += [dict(r, slice=f"{run.name}/{r['slice']}") for r in mine]
+    return records
+
+
+def combine(runs, json_out=None, min_inliers=None, oracle="inliers", against=None):
+    """The cells, figures and goals of finished run folders' records together: e.g. one run per
+    test slice (``--slices``), run as parallel processes. With ``min_inliers``, every recall is
+    rescored as if registration needed that many inliers (COLMAP's image_registrator's rule)."""
+    paper, records = table1.read_paper(), read_runs(runs, oracle)
+    other = read_runs(against, oracle) if against else None
     if min_inliers is not None:
         records = [rescored(r, min_inliers) for r in records]
+        other = other and [rescored(r, min_inliers) for r in other]
     title = f"## {len(runs)} run folder(s) together, ILP(query) on the test queries' {oracle}" + (
         f", registration with >= {min_inliers} inliers" if min_inliers else ""
     )
     report = dict(runs=[str(r) for r in runs], min_inliers=min_inliers, oracle=oracle,
                   **together(records, title, paper))  # fmt: skip
+    report["standard_error"] = slice_noise(records)
+    if other:
+        title = f"\n## minus {len(against)} run folder(s): cell by cell"
+        report["versus"] = dict(runs=[str(r) for r in against], **versus(records, other, title))
     if json_out:
         Path(json_out).write_text(to_json(report, indent=1) + "\n")
     return report
@@ -313,6 +362,7 @@ if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--seeds", type=int_list, help="world seeds")
     parser.add_argument("--combine", nargs="+", type=Path, metavar="RUN", help="only report these run folders together")
+    parser.add_argument("--versus", nargs="+", type=Path, metavar="RUN", help="with --combine: compare cell by cell")
     parser.add_argument(
         "--min-inliers", type=int, help="with --combine: rescore as if registration needed this many inliers"
     )
@@ -346,9 +396,11 @@ if __name__ == "__main__":
     args = parser.parse_args()
     if not args.seeds and not args.combine:
         parser.error("give --seeds, or --combine RUN [RUN ...]")
+    if args.versus and not args.combine:
+        parser.error("--versus compares with --combine's run folders: give --combine RUN [RUN ...]")
     try:
         if args.combine:
-            combine(args.combine, args.json, args.min_inliers, args.oracle)
+            combine(args.combine, args.json, args.min_inliers, args.oracle, args.versus)
             sys.exit(0)
         main(args.seeds, args.preset, args.world_config, args.street_length, args.selection_seeds, args.runs,
              args.random_fractions, args.ilp_fractions, args.ilp_max_nodes, args.json,

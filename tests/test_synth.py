@@ -357,12 +357,13 @@ FROZEN = {
     # configs gained issue 36's knobs (weather, view_change, facade_repeat, depth_noise) at their
     # neutral values, which change no byte of any world (FROZEN_TINY_FILES unchanged, and
     # tests/test_weather.py); hence new digests of the same worlds, at the same version. 2026-12-24:
-    # again for weather.image_share and weather.point_spread at 0, which draw nothing (tests/test_weather.py)
+    # again for weather.image_share and weather.point_spread at 0, which draw nothing (tests/test_weather.py),
+    # and for street_margin at 0, which builds the street as before
     "version": 3,
-    "small": "7ceda6d4af05cd15cdf421a527c4419371c69ccf6405c317beb539a5af203cc1",
-    "tiny": "243412cd6314f5c69af802b9847a35acaaef57053421b71b390e5e93add5c12b",
-    "paper": "79f45b1e33679b71d0a3723054c3b346fb6c315aa6d52f79a6769206fd688af7",
-    "dense": "50b9317810987eaebff9764405530b40caea03f8076d22c0b6db1402f33b1fdc",  # world fixed 2026-12-18
+    "small": "4f9c7f63ddf487f1898320a71c55b3b0db922234615fe35e130e7fbc548d67db",
+    "tiny": "37ac8bedb2091878f20848e9a9332e4c3663280ed58df995e19c1713e77b258b",
+    "paper": "acc6abc157a7c78ddcfd60dbcf10389d87f3f99de8b48f0ecee149750d95f466",
+    "dense": "c57a198091356b4e55b9e3cc9b1c11ca3ff7a08f344364d1b1af7456b12d3323",  # world fixed 2026-12-18
 }
 FROZEN_SLICES = {"small": 3, "tiny": 1, "paper": 1, "dense": 4}
 

@@ -199,13 +199,39 @@ def test_point_spread_varies_each_points_change_per_session():
     assert np.corrcoef(np.log(own), np.log(norms[1, 2]))[0, 1] > 0.8
 
 
+def end_over_middle(conf, w):
+    """Detections of the first and last two frames of each map session over the middle frames'."""
+    tree, ends, middle = cKDTree(w.xyz), [], []
+    for s in range(N_MAP):
+        frames = synth.session_cameras(conf, np.random.default_rng([2, s]))
+        n = [len(synth.detect(w, tree, conf, c, R, s, np.random.default_rng([1, s, i]))[0])
+             for i, (c, R, _) in enumerate(frames)]  # fmt: skip
+        ends, middle = ends + n[:2] + n[-2:], middle + n[4:-4]
+    return np.mean(ends) / np.mean(middle)
+
+
+def test_street_margin_builds_the_street_past_the_slice():
+    """street_margin: structure past both ends of the slice, the cameras where they were, so that
+    the end frames see about as much as the middle ones (without it, about two thirds)."""
+    conf, w = world({"street_length": 60.0})
+    wide_conf, wide = world({"street_length": 60.0, "street_margin": 15.0})
+    assert w.xyz[:, 0].min() > -0.5 and w.xyz[:, 0].max() < 60.5  # poles and trunks jitter by cm
+    assert wide.xyz[:, 0].min() < -14 and wide.xyz[:, 0].max() > 74
+    for side in (1.0, -1.0):  # buildings fill the margins on both sides
+        facade = wide.xyz[(wide.cls == synth.CLASSES.index("facade")) & (np.sign(wide.xyz[:, 1]) == side)]
+        assert facade[:, 0].min() < -14 and facade[:, 0].max() > 74
+    cams = [synth.session_cameras(c, np.random.default_rng(2)) for c in (conf, wide_conf)]
+    assert all(np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1]) for a, b in zip(*cams))
+    assert end_over_middle(conf, w) < 0.75 and end_over_middle(wide_conf, wide) > 0.85
+
+
 def test_a_world_from_before_a_knob_is_still_the_same_world(tmp_path):
     """A world.json written before a knob existed lacks its field; at the knob's neutral default it
     is the same world and is reused, and any other difference is still refused."""
     conf = synth.world_config("tiny")
     info = dict(version=synth.WORLD_VERSION, preset="tiny", seed=3, config=json.loads(json.dumps(asdict(conf))))
     del info["config"]["weather"]["image_share"], info["config"]["weather"]["point_spread"]
-    del info["config"]["depth_noise"]
+    del info["config"]["depth_noise"], info["config"]["street_margin"]
     (tmp_path / "world.json").write_text(json.dumps(info))
     synth.check_same_world(tmp_path, "tiny", 3)
     with pytest.raises(InputError, match=r"differs from the one asked for \(config\)"):
@@ -224,6 +250,7 @@ def test_a_world_from_before_a_knob_is_still_the_same_world(tmp_path):
         ({"weather": {"point_spread": -0.5}}, "weather.point_spread, depth_noise and view_change must be >= 0"),
         ({"weather": {"class_change": {"tree": 1.0}}}, "weather.class_change.tree: unknown key"),
         ({"view_scale_deg": 0}, "view_scale_deg must be > 0"),
+        ({"street_margin": -5}, "street_margin: -5 m; the street cannot stop before the slice"),
     ],
 )
 def test_bad_weather_is_one_line(tmp_path, values, message):
@@ -260,6 +287,39 @@ def test_calibrate_table_compares_the_36_cells():
     assert len(lines) == 2 + 12 and "| random | 30,000 | 0.070 / 0.07 |" in lines[2]
 
 
+def test_calibrate_versus_reads_the_noise_from_the_slices(capsys):
+    """--versus: two test slices 0.04 apart give each cell a standard error of 0.02 (their spread
+    over root 2); a world 0.1 higher is 0.1 off in all 36 cells, each beyond two standard errors of
+    the difference, and the same world against itself differs nowhere."""
+    import calibrate
+    import table1
+
+    paper = table1.read_paper()
+
+    def world(shift):
+        records = []
+        for name, offset in (("a", -0.02), ("b", 0.02)):
+            records.append(dict(method="full", slice=name, seed=None, n_kpts=2_800_000, recall={}, n_queries=10))
+            for row in calibrate.ROWS:
+                for i, size in enumerate([10_000] + paper["sizes_kpts"] + [400_000]):
+                    j = min(max(i - 1, 0), 3)
+                    rec = {k: paper["rows"][row][k][j] + offset + shift for k in calibrate.KEYS}
+                    records.append(dict(method=row, slice=name, seed=0, n_kpts=size, recall=rec, n_queries=10))
+        return records
+
+    noise = calibrate.slice_noise(world(0))
+    assert all(np.allclose(noise[row], 0.02) for row in calibrate.ROWS)
+    assert calibrate.slice_noise([r for r in world(0) if r["slice"] == "a"]) is None
+    higher = calibrate.versus(world(0.1), world(0), "## higher")
+    assert higher["beyond_two_se"] == 36
+    assert all(np.allclose(higher["difference"][row], 0.1) for row in calibrate.ROWS)
+    assert np.allclose(higher["standard_error"]["random"], 0.02 * np.sqrt(2))
+    same = calibrate.versus(world(0), world(0), "## same")
+    assert same["beyond_two_se"] == 0 and "0 of 36 cells differ by more than two" in capsys.readouterr().out
+    refused = calibrate_cli(["--seeds", "4", "--versus", "somewhere"])
+    assert refused.returncode == 2 and "--versus compares with --combine's run folders" in refused.stderr
+
+
 def calibrate_cli(args):
     script = ROOT / "experiments" / "calibrate.py"
     return subprocess.run([sys.executable, str(script), *args], capture_output=True, text=True)
@@ -287,6 +347,11 @@ def test_calibrate_runs_the_three_baselines_on_a_world(tmp_path):
     assert together.returncode == 0, together.stderr[-3000:]
     line = next(x for x in result.stdout.splitlines() if x.startswith("mean absolute error"))
     assert line in together.stdout and "## 1 run folder(s) together" in together.stdout
+    itself = calibrate_cli(
+        ["--combine", str(tmp_path / "calibrate-tiny-4"), "--versus", str(tmp_path / "calibrate-tiny-4")]
+    )
+    assert itself.returncode == 0 and "mean absolute difference 0.000, largest 0.000" in itself.stdout
+    assert "standard errors need two test slices on each side" in itself.stdout  # tiny has one
     # --min-inliers rescores from the per-query inlier counts: 0 changes nothing, more than any
     # query had leaves every recall 0
     inliers = max(q["n_inliers"] for q in full["queries"])

@@ -118,7 +118,11 @@ class Weather:
 
 @dataclass
 class WorldConfig:
-    street_length: float = 200.0  # m, per slice
+    street_length: float = 200.0  # m, per slice: where the cameras drive
+    # m of street built past each end of the slice (version 4): a real street does not end where a
+    # slice's images do, so the first and last frames see as much as the others; 0: version 3's
+    # world, which ends with the slice (its end frames see half a street)
+    street_margin: float = 0.0
     frame_spacing: float = 2.0  # m between consecutive frames of a session
     map_seasons: Tuple[str, ...] = ("summer", "summer", "late_summer", "summer", "late_summer", "summer")
     query_seasons: Tuple[str, ...] = ("autumn", "autumn", "winter", "winter", "spring", "winter")
@@ -291,6 +295,8 @@ def check(conf: WorldConfig, source) -> WorldConfig:
         raise InputError(source, "facade_repeat must lie in [0, 1], facade_period be > 0, repeat_spread >= 0")
     if conf.view_scale_deg <= 0:
         raise InputError(source, "view_scale_deg must be > 0")
+    if conf.street_margin < 0:
+        raise InputError(source, f"street_margin: {conf.street_margin:g} m; the street cannot stop before the slice")
     if set(w.class_change) != set(CLASSES) or min(w.class_change.values()) < 0:
         raise InputError(source, f"weather.class_change: one value >= 0 per class ({', '.join(CLASSES)})")
     if conf.retrieval.pairs not in ("retrieval", "poses"):

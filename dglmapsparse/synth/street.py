@@ -65,22 +65,24 @@ def make_world(conf: WorldConfig, rng) -> World:
     n_sessions = len(seasons)
     parts = []  # (xyz, cls, alive or None, own_crown)
     crowns = []
+    # the street goes on past the slice's ends (street_margin), where the cameras stop
+    lo, hi = -conf.street_margin, conf.street_length + conf.street_margin
     for side in (1.0, -1.0):
         # facades: buildings side by side, each at its own setback
-        x0 = 0.0
-        while x0 < conf.street_length:
+        x0 = lo
+        while x0 < hi:
             w = rng.uniform(*conf.building_width)
             h = rng.uniform(*conf.building_height)
             y = side * rng.uniform(*conf.facade_setback)
             n = rng.poisson(conf.facade_density * w * h)
-            xs = rng.uniform(x0, min(x0 + w, conf.street_length), n)
+            xs = rng.uniform(x0, min(x0 + w, hi), n)
             parts.append((np.c_[xs, np.full(n, y), rng.uniform(0, h, n)], FACADE, None, -1))
             x0 += w
-        for x in _along(rng, conf.street_length, conf.pole_spacing):
+        for x in lo + _along(rng, hi - lo, conf.pole_spacing):
             n = rng.poisson(conf.pole_density * conf.pole_height)
             p = np.c_[np.full(n, x), np.full(n, side * conf.pole_offset), rng.uniform(0, conf.pole_height, n)]
             parts.append((p + rng.normal(0, 0.05, p.shape) * [1, 1, 0], POLE, None, -1))
-        for x in _along(rng, conf.street_length, conf.tree_spacing):
+        for x in lo + _along(rng, hi - lo, conf.tree_spacing):
             r = rng.uniform(*conf.crown_radius)
             c = np.array([x, side * (conf.tree_offset + rng.uniform(-0.5, 0.5)), conf.crown_height])
             crowns.append(np.r_[c, r])
@@ -93,7 +95,7 @@ def make_world(conf: WorldConfig, rng) -> World:
                 (np.c_[np.full(n, x), np.full(n, c[1]), rng.uniform(0, conf.crown_height - r, n)], POLE, None, -1)
             )
         # parked cars, a new set in every session
-        for x in _along(rng, conf.street_length, conf.parking_spacing):
+        for x in lo + _along(rng, hi - lo, conf.parking_spacing):
             for s in range(n_sessions):
                 if rng.random() < conf.parking_occupancy:
                     n = conf.car_points
@@ -105,9 +107,9 @@ def make_world(conf: WorldConfig, rng) -> World:
                     alive = np.zeros(n_sessions, bool)
                     alive[s] = True
                     parts.append((p, CAR, alive, -1))
-    n = rng.poisson(conf.ground_density * conf.street_length * 2 * conf.ground_halfwidth)
+    n = rng.poisson(conf.ground_density * (hi - lo) * 2 * conf.ground_halfwidth)
     g = np.c_[
-        rng.uniform(0, conf.street_length, n),
+        rng.uniform(lo, hi, n),
         rng.uniform(-conf.ground_halfwidth, conf.ground_halfwidth, n),
         np.zeros(n),
     ]
