@@ -302,7 +302,8 @@ def versus(records, other, title):
     lines = [title, "| row | #kpts | " + " | ".join(f"{k}: difference (s.e.)" for k in KEYS) + " |", "|---" * 5 + "|"]
     for row in ROWS:
         for i in range(len(at)):
-            vals = [f"{diff[row][i, j]:+.3f}" + (f" ({se[row][i, j]:.3f})" if se else "") for j in range(len(KEYS))]
+            vals = [("–" if np.isnan(diff[row][i, j]) else f"{diff[row][i, j]:+.3f}")  # out of a curve's range
+                    + (f" ({se[row][i, j]:.3f})" if se else "") for j in range(len(KEYS))]  # fmt: skip
             lines.append(f"| {row} | {int(at[i]):,} | " + " | ".join(vals) + " |")
     d = np.stack([diff[row] for row in ROWS])
     beyond = None if se is None else int(np.sum(np.abs(d) > 2 * np.stack([se[row] for row in ROWS])))
