@@ -358,12 +358,12 @@ FROZEN = {
     # neutral values, which change no byte of any world (FROZEN_TINY_FILES unchanged, and
     # tests/test_weather.py); hence new digests of the same worlds, at the same version. 2026-12-24:
     # again for weather.image_share and weather.point_spread at 0, which draw nothing (tests/test_weather.py),
-    # and for street_margin at 0, which builds the street as before
+    # and for street_margin, weather.keypoints and weather.distractor_look at 0, which build and draw as before
     "version": 3,
-    "small": "4f9c7f63ddf487f1898320a71c55b3b0db922234615fe35e130e7fbc548d67db",
-    "tiny": "37ac8bedb2091878f20848e9a9332e4c3663280ed58df995e19c1713e77b258b",
-    "paper": "acc6abc157a7c78ddcfd60dbcf10389d87f3f99de8b48f0ecee149750d95f466",
-    "dense": "c57a198091356b4e55b9e3cc9b1c11ca3ff7a08f344364d1b1af7456b12d3323",  # world fixed 2026-12-18
+    "small": "e88bcf8f7377d3915de6a51708751f72bdcb1a63e215eb64c4b50a9bf18828a6",
+    "tiny": "96255fbb45d4535d46ce094edd925eed5e48ff51e07dfd5b95dbc9111ea91887",
+    "paper": "c94fce6d798c0091759fba1d9c08a5852f9d0ecf7fc3bf0d5d518542452a2c09",
+    "dense": "4577adca56022a0277dab12da89ff82ed0005f028d7c0312624bdb8c24ceb381",  # world fixed 2026-12-18
 }
 FROZEN_SLICES = {"small": 3, "tiny": 1, "paper": 1, "dense": 4}
 

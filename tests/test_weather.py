@@ -199,6 +199,38 @@ def test_point_spread_varies_each_points_change_per_session():
     assert np.corrcoef(np.log(own), np.log(norms[1, 2]))[0, 1] > 0.8
 
 
+def test_query_keypoint_budget_and_distractors_that_look_real(tmp_path):
+    """weather.keypoints fills every query image up to the budget with distractors, the map's
+    images as they were; distractor_look makes them look like real texture: a map descriptor's
+    nearest distractor is then about as close as a real point of another class."""
+    import kapture
+    import kapture.io.csv as kcsv
+    import kapture.io.features as kf
+
+    def keypoints(world, kind):
+        folder = world / "slice0" / kind
+        names = [n for _, _, n in kapture.flatten(kcsv.kapture_from_dir(str(folder)).records_camera)]
+        return {n: kf.image_keypoints_from_file(kf.get_keypoints_fullpath("r2d2", str(folder), n), np.float32, 3)
+                for n in names}  # fmt: skip
+
+    synth.main("tiny", 2, tmp_path / "v3")
+    synth.main("tiny", 2, tmp_path / "budget", overrides={"weather": {"keypoints": 900, "distractor_look": 1.0}})
+    plain, budget = keypoints(tmp_path / "v3", "map"), keypoints(tmp_path / "budget", "map")
+    assert all(np.array_equal(plain[n], budget[n]) for n in plain)  # the map's images untouched
+    q_plain = np.mean([len(k) for k in keypoints(tmp_path / "v3", "query").values()])
+    q_budget = np.mean([len(k) for k in keypoints(tmp_path / "budget", "query").values()])
+    assert q_plain < 600 and abs(q_budget - 900) < 30, (q_plain, q_budget)
+
+    conf = synth.world_config("tiny")
+    rng = np.random.default_rng(0)
+    real = synth.base_descriptors(np.full(2000, synth.CLASSES.index("facade")), conf.appearance, rng)
+    noise, looks = (synth.distractor_descriptors(2000, conf, np.random.default_rng(1), look) for look in (0.0, 1.0))
+    other = synth.base_descriptors(np.full(2000, synth.CLASSES.index("pole")), conf.appearance, rng)
+    nearest = [np.max(real[:200] @ d.T, axis=1).mean() for d in (noise, looks, other)]
+    assert nearest[0] < 0.35 < nearest[1] and abs(nearest[1] - nearest[2]) < 0.1, nearest
+    assert np.allclose(np.linalg.norm(looks, axis=1), 1, atol=1e-5)
+
+
 def end_over_middle(conf, w):
     """Detections of the first and last two frames of each map session over the middle frames'."""
     tree, ends, middle = cKDTree(w.xyz), [], []
@@ -230,7 +262,8 @@ def test_a_world_from_before_a_knob_is_still_the_same_world(tmp_path):
     is the same world and is reused, and any other difference is still refused."""
     conf = synth.world_config("tiny")
     info = dict(version=synth.WORLD_VERSION, preset="tiny", seed=3, config=json.loads(json.dumps(asdict(conf))))
-    del info["config"]["weather"]["image_share"], info["config"]["weather"]["point_spread"]
+    for knob in ("image_share", "point_spread", "keypoints", "distractor_look"):
+        del info["config"]["weather"][knob]
     del info["config"]["depth_noise"], info["config"]["street_margin"]
     (tmp_path / "world.json").write_text(json.dumps(info))
     synth.check_same_world(tmp_path, "tiny", 3)
@@ -245,9 +278,11 @@ def test_a_world_from_before_a_knob_is_still_the_same_world(tmp_path):
     [
         ({"weather": {"change": [1.0, 1.0]}}, "weather.change: one value per query session (6)"),
         ({"weather": {"repeatability": [-1, 1, 1, 1, 1, 1]}}, "must be >= 0"),
-        ({"weather": {"saliency_change": 1.5}}, "saliency_change and weather.image_share in [0, 1]"),
-        ({"weather": {"image_share": -0.1}}, "weather.image_share in [0, 1]"),
-        ({"weather": {"point_spread": -0.5}}, "weather.point_spread, depth_noise and view_change must be >= 0"),
+        ({"weather": {"saliency_change": 1.5}}, "saliency_change, weather.image_share and weather.distractor_look in"),
+        ({"weather": {"image_share": -0.1}}, "weather.image_share and weather.distractor_look in [0, 1]"),
+        ({"weather": {"distractor_look": 2}}, "weather.distractor_look in [0, 1]"),
+        ({"weather": {"point_spread": -0.5}}, "weather.point_spread, weather.keypoints, depth_noise and view_change"),
+        ({"weather": {"keypoints": -10}}, "weather.keypoints, depth_noise and view_change must be >= 0"),
         ({"weather": {"class_change": {"tree": 1.0}}}, "weather.class_change.tree: unknown key"),
         ({"view_scale_deg": 0}, "view_scale_deg must be > 0"),
         ({"street_margin": -5}, "street_margin: -5 m; the street cannot stop before the slice"),

@@ -77,6 +77,7 @@ from .street import (
     World,
     base_descriptors,
     detect,
+    distractor_descriptors,
     foliage_textures,
     image_weather,
     make_world,
@@ -88,7 +89,8 @@ from .street import (
 __all__ = [
     "CAR", "CLASSES", "DIM", "FACADE", "FOLIAGE", "GLOBAL_TYPE", "GROUND", "POLE", "PRESETS", "WORLD_VERSION",
     "Appearance", "Preset", "Retrieval", "Season", "Weather", "WorldConfig", "check", "session_starts", "world_config",
-    "global_descriptors", "generate_slice", "World", "base_descriptors", "detect", "foliage_textures", "make_world",
+    "global_descriptors", "generate_slice", "World", "base_descriptors", "detect", "distractor_descriptors",
+    "foliage_textures", "make_world",
     "observed_descriptors", "session_cameras", "weather_change", "image_weather", "check_same_world", "main",
     "add_arguments", "run",
 ]  # fmt: skip

@@ -103,7 +103,11 @@ class Weather:
     ``point_spread``: the log-normal spread of one point's change around its class's in a session
     (snow settles on ledges and not on walls, rain darkens stone and not glass), drawn anew per
     session with its mean square kept, so that a point that matches well in one query session
-    may not in the next.
+    may not in the next. ``keypoints``: every query image's keypoint budget (a detector keeps its
+    top k responses whatever the season), filled with keypoints no map point explains where
+    the weather took detections; 0: only the usual ``distractor_ratio``. ``distractor_look``:
+    the share of a query image's distractors whose descriptors look like real texture (snow, wet
+    pavement, new clutter) rather than noise that matches nothing.
     Empty tuples and zero (the defaults, for any number of query sessions): version 3's query side."""
 
     change: Tuple[float, ...] = ()  # empty: no change in any session
@@ -114,6 +118,8 @@ class Weather:
     saliency_change: float = 0.0
     image_share: float = 0.0
     point_spread: float = 0.0
+    keypoints: int = 0
+    distractor_look: float = 0.0
 
 
 @dataclass
@@ -283,13 +289,16 @@ def check(conf: WorldConfig, source) -> WorldConfig:
         or min(w.repeatability, default=1) < 0
         or not 0 <= w.saliency_change <= 1
         or not 0 <= w.image_share <= 1
+        or not 0 <= w.distractor_look <= 1
+        or w.keypoints < 0
         or w.point_spread < 0
         or conf.depth_noise < 0
         or conf.view_change < 0
     ):
         raise InputError(
-            source, "weather.change, weather.repeatability, weather.point_spread, depth_noise and view_change must "
-            "be >= 0, weather.saliency_change and weather.image_share in [0, 1]",
+            source, "weather.change, weather.repeatability, weather.point_spread, weather.keypoints, depth_noise and "
+            "view_change must be >= 0, weather.saliency_change, weather.image_share and weather.distractor_look in "
+            "[0, 1]",
         )  # fmt: skip
     if not 0 <= conf.facade_repeat <= 1 or conf.facade_period <= 0 or conf.repeat_spread < 0:
         raise InputError(source, "facade_repeat must lie in [0, 1], facade_period be > 0, repeat_spread >= 0")

@@ -12,8 +12,8 @@ from .. import pairs
 from .presets import CLASSES, DIM, GLOBAL_TYPE, WorldConfig, session_starts
 from .retrieval import _global_config, _pairs, _write_global_features
 from .street import (
-    _unit,
     detect,
+    distractor_descriptors,
     foliage_textures,
     image_weather,
     make_world,
@@ -57,10 +57,14 @@ def _write_session_images(folder, world, tree, conf, sessions, seed, textures, r
             own = image_weather(world, ids, conf, seed, s, f)
             desc = observed_descriptors(world, ids, s, textures, conf, rng, weather, centre, own)
             n_extra = rng.poisson(conf.distractor_ratio * len(ids))
+            query = s >= len(conf.map_seasons)
+            if query and conf.weather.keypoints:  # the detector's top-k: other texture fills what weather took
+                n_extra = max(n_extra, int(rng.poisson(conf.weather.keypoints)) - len(ids))
             extra_uv = rng.uniform([0, 0], [conf.width, conf.height], (n_extra, 2)).astype(np.float32)
             order = rng.permutation(len(ids) + n_extra)  # keypoint files are not sorted by kind
             kps = np.r_[np.c_[uv, 4.0 + 20.0 / depth], np.c_[extra_uv, rng.uniform(2, 8, n_extra)]][order]
-            descs = np.r_[desc, _unit(rng.normal(size=(n_extra, DIM)))][order]
+            look = conf.weather.distractor_look if query else 0.0
+            descs = np.r_[desc, distractor_descriptors(n_extra, conf, rng, look)][order]
             kp_of_det = np.argsort(order)[: len(ids)]
             kpath = Path(get_keypoints_fullpath("r2d2", str(folder), name))
             kpath.parent.mkdir(parents=True, exist_ok=True)

@@ -308,6 +308,20 @@ def observed_descriptors(
     return _unit(d + conf.desc_noise / np.sqrt(DIM) * rng.normal(size=d.shape))
 
 
+def distractor_descriptors(n, conf: WorldConfig, rng, look=0.0):
+    """(n, DIM) descriptors of keypoints that no map point explains. Version 3's are isotropic
+    noise, far from every real descriptor, so they match nothing. A share ``look`` of them looks
+    like real texture instead (a random class's words and own part, as ``base_descriptors`` draws
+    them, plus observation noise): the snow, wet pavement and new clutter a winter query detects
+    resemble what the map holds, so they can be a map keypoint's nearest neighbour."""
+    out = _unit(rng.normal(size=(n, DIM)))
+    if look > 0:
+        real = np.flatnonzero(rng.random(n) < look)
+        d = base_descriptors(rng.integers(0, len(CLASSES), len(real)), conf.appearance, rng)
+        out[real] = _unit(d + conf.desc_noise / np.sqrt(DIM) * rng.normal(size=d.shape))
+    return out
+
+
 def weather_change(world, conf: WorldConfig, seed, session):
     """(N, DIM) float32: every point's descriptor change in this query session (``Weather``), the
     same for all its observations in the session; None for a map session or a calm one."""
