@@ -305,6 +305,11 @@ def observed_descriptors(
         d = _unit(d + view_change(world, ids, centre, conf))
     if weather is not None or image_weather is not None:
         d = _unit(d + (0 if weather is None else weather[ids]) + (0 if image_weather is None else image_weather))
+    return _with_noise(d, conf, rng)
+
+
+def _with_noise(d, conf: WorldConfig, rng):
+    """Unit descriptors ``d`` plus one observation's noise (``desc_noise``)."""
     return _unit(d + conf.desc_noise / np.sqrt(DIM) * rng.normal(size=d.shape))
 
 
@@ -318,7 +323,7 @@ def distractor_descriptors(n, conf: WorldConfig, rng, look=0.0):
     if look > 0:
         real = np.flatnonzero(rng.random(n) < look)
         d = base_descriptors(rng.integers(0, len(CLASSES), len(real)), conf.appearance, rng)
-        out[real] = _unit(d + conf.desc_noise / np.sqrt(DIM) * rng.normal(size=d.shape))
+        out[real] = _with_noise(d, conf, rng)
     return out
 
 
