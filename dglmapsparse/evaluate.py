@@ -26,7 +26,15 @@ import kapture
 import numpy as np
 
 from .io_utils import atomic_dir, run_tool, script_path, to_json
-from .localize import LocalizeConfig, add_localizer_arguments, config, localize, write_localized
+from .localize import (
+    LocalizeConfig,
+    TwoViewConfig,
+    add_localizer_arguments,
+    config,
+    localize,
+    write_extra_localized,
+    write_localized,
+)
 from .sparsify import read_provenance
 
 logger = logging.getLogger(__name__)
@@ -120,16 +128,20 @@ def _kapture_evaluate(localized, query, names, out, log):
 
 def main(
     map_dir, query_dir, pairs_file, out, localizer="fast", keypoints=None, descriptors=None, conf=None, labels=None,
-    sensors=None, allow_unknown_pairs=False,
+    sensors=None, allow_unknown_pairs=False, localized_out=None, correspondences_out=None, verified_out=None,
 ):  # fmt: skip
-    """Localize, evaluate, write OUT/results.json and OUT/poses; returns the results record."""
+    """Localize, evaluate, write OUT/results.json and OUT/poses; returns the results record. With
+    ``localized_out`` (and ``correspondences_out``, ``verified_out``), the same localization is also
+    written as ``localize.main`` writes it, so that a map's labels and its evaluation cost one."""
     conf = conf or LocalizeConfig()
     provenance = read_provenance(map_dir) or {}
+    verify = TwoViewConfig() if verified_out is not None else None
     with atomic_dir(out) as tmp:
         work = tmp / "work"
         loc, m, q = localize(
-            map_dir, query_dir, pairs_file, localizer, keypoints, descriptors, conf, work, sensors, allow_unknown_pairs
-        )
+            map_dir, query_dir, pairs_file, localizer, keypoints, descriptors, conf, work, sensors, allow_unknown_pairs,
+            verify,
+        )  # fmt: skip
         gt_names = ground_truth_names(q)
         errors = pose_errors(loc, q, gt_names) if gt_names else {}
         record = {
@@ -168,6 +180,10 @@ def main(
             shutil.copy(work / "pipeline.log", tmp / "pipeline.log")
         shutil.rmtree(work, ignore_errors=True)
         write_localized(tmp / "poses", loc, q, with_observations=False)
+        if localized_out is not None:
+            with atomic_dir(localized_out) as tmp_loc:
+                write_localized(tmp_loc, loc, q)
+        write_extra_localized(loc, q, correspondences_out, verified_out)
         (tmp / "results.json").write_text(to_json(record, indent=1) + "\n")
     if not gt_names:
         print(

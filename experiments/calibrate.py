@@ -146,9 +146,7 @@ def run_world(out, preset, seed, overrides, config, selection_seeds, conf, rando
                   lambda: localize.main(sl / "map", sl / "query", pairs, again, sensors=["cam1"], **extra),
                   timings)  # fmt: skip
             shutil.rmtree(again, ignore_errors=True)  # its inliers are ``loc``'s: the same localization
-        stage(f"localize {name} test queries", loc,
-              lambda: localize.main(sl / "map", sl / "query", pairs, loc, sensors=["cam1"], **extra),
-              timings)  # fmt: skip
+        stage(f"localize {name} test queries", loc, lambda: localize_test_queries(out, sl, name, loc, extra), timings)
         # every oracle's query set this run folder holds, so that asking for another oracle later
         # rebuilds the graph once, not at each switch
         queries.update({q: out / "localized" / name / q for q, _, _ in ORACLES.values()
@@ -169,6 +167,16 @@ def run_world(out, preset, seed, overrides, config, selection_seeds, conf, rando
         baselines.evaluate_slice(out, sl, name, gdir, ["ilp-query"], budgets(n, ilp_fractions), selection_seeds,
                                  conf, timings, queries=query_set, variant=variant)  # fmt: skip
     return ([] if screen else oracle_records(baselines.collect(out), oracle)), info, ceilings, full
+
+
+def localize_test_queries(out, sl, name, loc, extra):
+    """The test queries' poses on the full map are also its evaluation: one localization writes both
+    (``evaluate_slice`` then reuses the record), unless the run folder already holds that record."""
+    full_eval, pairs = out / "evals" / name / "full", sl / "pairs_query_map.txt"
+    if full_eval.exists():
+        return localize.main(sl / "map", sl / "query", pairs, loc, sensors=["cam1"], **extra)
+    return evaluate.main(sl / "map", sl / "query", pairs, full_eval, labels={"slice": name}, sensors=["cam1"],
+                         localized_out=loc, **extra)  # fmt: skip
 
 
 def oracle_records(records, oracle):

@@ -2,6 +2,7 @@
 ``localize --verified-out``: true matches of a pair kept, wrong ones and thin pairs dropped, as
 COLMAP's own two-view geometry decides."""
 
+from pathlib import Path
 from types import SimpleNamespace
 
 import kapture
@@ -118,3 +119,24 @@ def test_verified_out_writes_the_correspondences_of_verified_matches(synth_tiny,
                       "--verified-out", tmp_path / "kv")  # fmt: skip
     assert refused.returncode != 0 and len(refused.stderr.strip().splitlines()) == 1
     assert "--verified-out" in refused.stderr and not (tmp_path / "k").exists() and not (tmp_path / "kv").exists()
+
+
+def test_evaluate_writes_the_localization_it_evaluates(synth_tiny, tmp_path):
+    """``evaluate.main(localized_out=..., verified_out=...)``: one localization gives the record
+    ``evaluate`` alone gives and the localized kaptures ``localize`` alone writes, file for file
+    (calibrate.py's full map costs one localization, not two)."""
+    from dglmapsparse import evaluate, localize
+
+    slice0 = synth_tiny / "slice0"
+    args = (slice0 / "map", slice0 / "query", slice0 / "pairs_query_map.txt")
+    both = evaluate.main(*args, tmp_path / "both", sensors=["cam1"], localized_out=tmp_path / "loc",
+                         verified_out=tmp_path / "verified")  # fmt: skip
+    alone = evaluate.main(*args, tmp_path / "alone", sensors=["cam1"])
+    assert {k: v for k, v in both.items() if k != "seconds"} == {k: v for k, v in alone.items() if k != "seconds"}
+    assert both["n_localized"] > 0 and any(q["n_inliers"] for q in both["queries"])
+    localize.main(*args, tmp_path / "ref", sensors=["cam1"], verified_out=tmp_path / "ref-verified")
+    for ours, ref in (("loc", "ref"), ("verified", "ref-verified")):
+        files = sorted(p.relative_to(tmp_path / ref) for p in (tmp_path / ref).rglob("*") if p.is_file())
+        assert Path("reconstruction/observations.txt") in files and Path("sensors/trajectories.txt") in files
+        for f in files:
+            assert (tmp_path / ours / f).read_bytes() == (tmp_path / ref / f).read_bytes(), f

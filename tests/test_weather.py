@@ -373,8 +373,10 @@ def test_calibrate_runs_the_three_baselines_on_a_world(tmp_path):
     assert np.array(seed["cells"]["random"]).shape == (4, 3) and seed["world"]["map_kpts_per_image"] > 0
     assert not (tmp_path / "calibrate-tiny-4" / "localized" / "slice0" / "train").exists()  # test queries only
     assert not list((tmp_path / "calibrate-tiny-4").glob("**/labels_*.npz"))
-    # the full-map recall read from the test queries' localization is the full map's evaluation
+    # the full-map recall read from the test queries' localization is the full map's evaluation,
+    # written by that one localization (the evaluation stage reuses it)
     full = json.loads((tmp_path / "calibrate-tiny-4" / "evals" / "slice0" / "full" / "results.json").read_text())
+    assert "[evaluate slice0 full map] reusing" in result.stdout
     assert seed["full_map"]["slice0"] == full["recall"]
     assert "full map slice0: " + " / ".join(f"{v:.3f}" for v in full["recall"].values()) in result.stdout
     # --combine reports finished run folders together: for one run, its own figures

@@ -96,8 +96,8 @@ __all__ = [
     "verified_matches",
     "mutual_matches", "reference_mutual_matches", "PRECISIONS", "MatchStats", "product_floor", "MIN_INLIERS",
     "POSELIB_MODELS", "SOLVERS", "estimate_poses", "poselib_solver", "poses_agree", "pycolmap_solver", "solver",
-    "localize_fast", "localize", "write_localized", "main", "add_localizer_arguments", "add_arguments", "config",
-    "run",
+    "localize_fast", "localize", "write_localized", "write_extra_localized", "main", "add_localizer_arguments",
+    "add_arguments", "config", "run",
 ]  # fmt: skip
 
 
@@ -206,6 +206,14 @@ def write_localized(out, loc: Localization, q: Queries, with_observations=True, 
         kcsv.kapture_to_dir(str(out), base)
 
 
+def write_extra_localized(loc, q, correspondences_out=None, verified_out=None):
+    """The same localization again, each folder given with its other observations (``write_localized``)."""
+    for kind, extra in (("correspondences", correspondences_out), ("verified", verified_out)):
+        if extra is not None:
+            with atomic_dir(extra) as tmp_extra:
+                write_localized(tmp_extra, loc, q, kind=kind)
+
+
 def main(
     map_dir, query_dir, pairs_file, out, localizer="fast", keypoints=None, descriptors=None, conf=None, sensors=None,
     allow_unknown_pairs=False, correspondences_out=None, verified_out=None,
@@ -221,10 +229,7 @@ def main(
         )  # fmt: skip
         shutil.rmtree(tmp / "work", ignore_errors=True)
         write_localized(tmp, loc, q)
-        for kind, extra in (("correspondences", correspondences_out), ("verified", verified_out)):
-            if extra is not None:
-                with atomic_dir(extra) as tmp_extra:
-                    write_localized(tmp_extra, loc, q, kind=kind)
+        write_extra_localized(loc, q, correspondences_out, verified_out)
     how = localizer if localizer == "kapture" else f"{localizer}, {loc.info['ransac']} RANSAC"
     print(f"{out}: {len(loc.poses)}/{len(loc.names)} queries localized ({how}, {loc.seconds:.1f} s)")
     return loc
