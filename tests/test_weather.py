@@ -355,6 +355,23 @@ def test_calibrate_versus_reads_the_noise_from_the_slices(capsys):
     assert refused.returncode == 2 and "--versus compares with --combine's run folders" in refused.stderr
 
 
+def test_the_committed_calibration_records_give_the_documented_cells(capsys):
+    """data/calibration/records/: the full-size runs that outlast their machine give, through
+    ``--combine``, the cells docs/synthetic-world.md reports (Z13 on world seed 900)."""
+    import calibrate
+
+    runs = sorted((ROOT / "data" / "calibration" / "records" / "Z13-900").glob("calibrate-dense-900-*-slice*"))
+    assert [r.name[-6:] for r in runs] == ["slice1", "slice2", "slice3"]
+    report = calibrate.combine(runs, oracle="verified")
+    cells = report["cells"]
+    assert len(report["at"]) == 4 and np.round(cells["ilp-map"][0], 3).tolist() == [0.153, 0.168, 0.192]
+    assert np.round(cells["ilp-query"][:, 0], 3).tolist() == [0.215, 0.301, 0.369, 0.497]
+    doc = (ROOT / "docs" / "synthetic-world.md").read_text()
+    line = next(x for x in capsys.readouterr().out.splitlines() if x.startswith("mean absolute error"))
+    assert line.startswith("mean absolute error over the 36 cells: 0.126") and "| mean absolute error ≤ 0.05 | 0.126 |" in doc
+    assert "| Random | 0.068 / 0.073 / 0.081 (0.07 / 0.07 / 0.09) |" in doc
+
+
 def calibrate_cli(args):
     script = ROOT / "experiments" / "calibrate.py"
     return subprocess.run([sys.executable, str(script), *args], capture_output=True, text=True)
