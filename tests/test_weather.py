@@ -368,7 +368,8 @@ def test_the_committed_calibration_records_give_the_documented_cells(capsys):
     assert np.round(cells["ilp-query"][:, 0], 3).tolist() == [0.215, 0.301, 0.369, 0.497]
     doc = (ROOT / "docs" / "synthetic-world.md").read_text()
     line = next(x for x in capsys.readouterr().out.splitlines() if x.startswith("mean absolute error"))
-    assert line.startswith("mean absolute error over the 36 cells: 0.126") and "| mean absolute error ≤ 0.05 | 0.126 |" in doc
+    assert line.startswith("mean absolute error over the 36 cells: 0.126")
+    assert "| mean absolute error ≤ 0.05 | 0.126 |" in doc
     assert "| Random | 0.068 / 0.073 / 0.081 (0.07 / 0.07 / 0.09) |" in doc
 
 
