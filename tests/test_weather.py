@@ -502,7 +502,8 @@ def test_calibrate_screen_localizes_and_stops(tmp_path):
     assert "oracle ceiling slice0: 1.07% of the kpts" in result.stdout and "mean absolute error" not in result.stdout
     run = tmp_path / "calibrate-tiny-5-both"
     assert (run / "graphs" / "slice0" / "queries_test.npz").is_file() and not (run / "camera_maps").exists()
-    assert not (run / "evals").exists() and not (run / "selections").exists()
+    # the one localization is also the full map's record, which a full run then reuses; no sparse map
+    assert [p.name for p in (run / "evals" / "slice0").iterdir()] == ["full"] and not (run / "selections").exists()
     screened = json.loads((tmp_path / "s.json").read_text())["seeds"]["5"]
     assert len(screened["ceilings"]["slice0"]) == 4 and set(screened["full_map"]["slice0"]) == set(evaluate.THRESHOLDS)
     assert "full map slice0: " in result.stdout
