@@ -32,8 +32,8 @@ from .localize import (
     add_localizer_arguments,
     config,
     localize,
-    write_extra_localized,
     write_localized,
+    write_localized_folders,
 )
 from .sparsify import read_provenance
 
@@ -180,10 +180,7 @@ def main(
             shutil.copy(work / "pipeline.log", tmp / "pipeline.log")
         shutil.rmtree(work, ignore_errors=True)
         write_localized(tmp / "poses", loc, q, with_observations=False)
-        if localized_out is not None:
-            with atomic_dir(localized_out) as tmp_loc:
-                write_localized(tmp_loc, loc, q)
-        write_extra_localized(loc, q, correspondences_out, verified_out)
+        write_localized_folders(loc, q, localized_out, correspondences_out, verified_out)
         (tmp / "results.json").write_text(to_json(record, indent=1) + "\n")
     if not gt_names:
         print(

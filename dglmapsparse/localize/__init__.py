@@ -96,7 +96,7 @@ __all__ = [
     "verified_matches",
     "mutual_matches", "reference_mutual_matches", "PRECISIONS", "MatchStats", "product_floor", "MIN_INLIERS",
     "POSELIB_MODELS", "SOLVERS", "estimate_poses", "poselib_solver", "poses_agree", "pycolmap_solver", "solver",
-    "localize_fast", "localize", "write_localized", "write_extra_localized", "main", "add_localizer_arguments",
+    "localize_fast", "localize", "write_localized", "write_localized_folders", "main", "add_localizer_arguments",
     "add_arguments", "config", "run",
 ]  # fmt: skip
 
@@ -206,12 +206,13 @@ def write_localized(out, loc: Localization, q: Queries, with_observations=True, 
         kcsv.kapture_to_dir(str(out), base)
 
 
-def write_extra_localized(loc, q, correspondences_out=None, verified_out=None):
-    """The same localization again, each folder given with its other observations (``write_localized``)."""
-    for kind, extra in (("correspondences", correspondences_out), ("verified", verified_out)):
-        if extra is not None:
-            with atomic_dir(extra) as tmp_extra:
-                write_localized(tmp_extra, loc, q, kind=kind)
+def write_localized_folders(loc, q, inliers_out=None, correspondences_out=None, verified_out=None):
+    """``write_localized`` into each folder given (atomically), with that folder's observations."""
+    folders = {"inliers": inliers_out, "correspondences": correspondences_out, "verified": verified_out}
+    for kind, folder in folders.items():
+        if folder is not None:
+            with atomic_dir(folder) as tmp:
+                write_localized(tmp, loc, q, kind=kind)
 
 
 def main(
@@ -229,7 +230,7 @@ def main(
         )  # fmt: skip
         shutil.rmtree(tmp / "work", ignore_errors=True)
         write_localized(tmp, loc, q)
-        write_extra_localized(loc, q, correspondences_out, verified_out)
+        write_localized_folders(loc, q, None, correspondences_out, verified_out)
     how = localizer if localizer == "kapture" else f"{localizer}, {loc.info['ransac']} RANSAC"
     print(f"{out}: {len(loc.poses)}/{len(loc.names)} queries localized ({how}, {loc.seconds:.1f} s)")
     return loc
