@@ -355,22 +355,34 @@ def test_calibrate_versus_reads_the_noise_from_the_slices(capsys):
     assert refused.returncode == 2 and "--versus compares with --combine's run folders" in refused.stderr
 
 
-def test_the_committed_calibration_records_give_the_documented_cells(capsys):
+# (config-seed folder, ILP(map)'s cells at the smallest size, ILP(query)'s at (0.25 m, 2°), the mean
+# absolute error, the Random line docs/synthetic-world.md prints)
+COMMITTED_RECORDS = [
+    ("Z13-900", [0.153, 0.168, 0.192], [0.215, 0.301, 0.369, 0.497], "0.126",
+     "| Random | 0.068 / 0.073 / 0.081 (0.07 / 0.07 / 0.09) |"),
+    ("Z14-900", [0.246, 0.267, 0.303], [0.489, 0.726, 0.811, 0.889], "0.097",
+     "| Random | 0.117 / 0.124 / 0.132 (0.07 / 0.07 / 0.09) |"),
+]  # fmt: skip
+
+
+@pytest.mark.parametrize("case", COMMITTED_RECORDS, ids=[c[0] for c in COMMITTED_RECORDS])
+def test_the_committed_calibration_records_give_the_documented_cells(capsys, case):
     """data/calibration/records/: the full-size runs that outlast their machine give, through
-    ``--combine``, the cells docs/synthetic-world.md reports (Z13 on world seed 900)."""
+    ``--combine``, the cells docs/synthetic-world.md reports (Z13 and Z14 on world seed 900)."""
     import calibrate
 
-    runs = sorted((ROOT / "data" / "calibration" / "records" / "Z13-900").glob("calibrate-dense-900-*-slice*"))
+    folder, ilp_map, ilp_query, mae, random_line = case
+    runs = sorted((ROOT / "data" / "calibration" / "records" / folder).glob("calibrate-dense-900-*-slice*"))
     assert [r.name[-6:] for r in runs] == ["slice1", "slice2", "slice3"]
     report = calibrate.combine(runs, oracle="verified")
     cells = report["cells"]
-    assert len(report["at"]) == 4 and np.round(cells["ilp-map"][0], 3).tolist() == [0.153, 0.168, 0.192]
-    assert np.round(cells["ilp-query"][:, 0], 3).tolist() == [0.215, 0.301, 0.369, 0.497]
+    assert len(report["at"]) == 4 and np.round(cells["ilp-map"][0], 3).tolist() == ilp_map
+    assert np.round(cells["ilp-query"][:, 0], 3).tolist() == ilp_query
     doc = (ROOT / "docs" / "synthetic-world.md").read_text()
     line = next(x for x in capsys.readouterr().out.splitlines() if x.startswith("mean absolute error"))
-    assert line.startswith("mean absolute error over the 36 cells: 0.126")
-    assert "| mean absolute error ≤ 0.05 | 0.126 |" in doc
-    assert "| Random | 0.068 / 0.073 / 0.081 (0.07 / 0.07 / 0.09) |" in doc
+    assert line.startswith(f"mean absolute error over the 36 cells: {mae}")
+    assert f"| mean absolute error ≤ 0.05 | {mae} |" in doc
+    assert random_line in doc
 
 
 def calibrate_cli(args):
