@@ -23,6 +23,12 @@ inliers (COLMAP's ``image_registrator`` defaults ask 30, ``kapture_pycolmap_loca
 (0.25 m, 2°) and for the others, their inliers and how many of them (same query, same point)
 were inliers on the full map: what a sparse map matches that the full map did not.
 
+``--pairs EVERY`` measures two-view verification pair by pair on a ``calibrate.py`` run's camera-1
+map, for every EVERY-th test query: each retrieved pair's distance (true camera centres), its
+mutual nearest neighbours, how many of them are true (the map point reprojects within 8 px of the
+query keypoint under the query's true pose), whether the pair is verified (``localize.verify``) and
+how many of its inliers are true, by distance band.
+
 May import: dglmapsparse, baselines, table1; the world's truth files, as an analysis (never a method's input).
 """
 
@@ -215,6 +221,66 @@ def recovered(run, slice_name, tag):
     return lines
 
 
+def _median(values):
+    return f"{np.median(values):.0f}" if len(values) else "-"
+
+
+BANDS = ((0.0, 5.0), (5.0, 10.0), (10.0, np.inf))  # m between the query's and the map image's centres
+
+
+def pair_verification(run, slice_name, every=6, max_error=8.0):
+    """Markdown: per distance band, the retrieved pairs of every ``every``-th camera-1 test query,
+    their mutual nearest neighbours, the true ones among them, the verified pairs and the true
+    share of their inliers (a match is true when its map point reprojects within ``max_error`` px
+    of the query keypoint under the true pose; the query kapture's poses, not the truth file)."""
+    import kapture
+    import quaternion
+
+    from dglmapsparse.localize import LocalizeConfig, TwoViewConfig, matching_inputs, pair_matches, verified_matches
+    from dglmapsparse.localize.inputs import read_map, read_queries
+    from dglmapsparse.pairs import read_pairs
+
+    sl = Path(run) / "camera_maps" / slice_name
+    if not (sl / "map").is_dir():
+        raise InputError(sl / "map", "missing: --pairs reads a calibrate.py run's camera-1 map")
+    m = read_map(sl / "map")
+    q = read_queries(sl / "query", m.feature_types, sensors=[baselines.CAMERAS[1]])
+    q.names, q.sensors = q.names[::every], q.sensors[::every]
+    every_name = [n for _, _, n in kapture.flatten(q.kd.records_camera)] + list(m.names)
+    x = matching_inputs(m, q, read_pairs(sl / "pairs_query_map.txt", q.names, m.names, every_name))
+    pair, kp, row, _ = pair_matches(x, LocalizeConfig())
+    ok = verified_matches(x, m, q, pair, kp, row, TwoViewConfig())
+    q_rec = {n: (ts, s) for ts, s, n in kapture.flatten(q.kd.records_camera)}
+    m_rec = {n: (ts, s) for ts, s, n in kapture.flatten(m.kd.records_camera)}
+    order = np.argsort(pair, kind="stable")
+    bounds = np.searchsorted(pair[order], np.arange(len(x.pair_q) + 1))
+    stats = []  # per pair: distance, matches, true matches, verified inliers, true among them
+    for p, (i, j) in enumerate(zip(x.pair_q, x.pair_m)):
+        pose, sensor = q.kd.trajectories[q_rec[q.names[i]]], q.kd.sensors[q.sensors[i]]
+        centre = np.asarray(pose.inverse().t).ravel()
+        other = np.asarray(m.kd.trajectories[m_rec[m.names[j]]].inverse().t).ravel()
+        rows = order[bounds[p] : bounds[p + 1]]
+        point = x.m_point[row[rows]]
+        cam = m.points_xyz[np.maximum(point, 0)] @ quaternion.as_rotation_matrix(pose.r).T + np.asarray(pose.t).ravel()
+        fx, fy, cx, cy = (float(v) for v in sensor.camera_params[2:6])  # kapture's PINHOLE: w, h, fx, fy, cx, cy
+        with np.errstate(divide="ignore", invalid="ignore"):
+            uv = np.stack([fx * cam[:, 0] / cam[:, 2] + cx, fy * cam[:, 1] / cam[:, 2] + cy], axis=1)
+        err = np.linalg.norm(uv - x.q_xy[i][kp[rows]], axis=1)
+        true = (point >= 0) & (cam[:, 2] > 0) & (err < max_error)
+        stats.append((np.linalg.norm(centre - other), len(rows), true.sum(), ok[rows].sum(), (ok[rows] & true).sum()))
+    stats = np.array(stats, dtype=np.float64).reshape(-1, 5)
+    lines = [f"| {slice_name}: pairs (every {every}th test query) | pairs | matches | true | verified | inliers "
+             "| true among them |", "|---|---|---|---|---|---|---|"]  # fmt: skip
+    for lo, hi in BANDS:
+        band = stats[(stats[:, 0] >= lo) & (stats[:, 0] < hi)]
+        verified = band[band[:, 3] > 0]
+        true_share = f"{verified[:, 4].sum() / verified[:, 3].sum():.2f}" if len(verified) else "-"
+        label = f"{lo:.0f} m or more" if hi == np.inf else f"{lo:.0f}-{hi:.0f} m"
+        lines.append(f"| {label} | {len(band)} | {_median(band[:, 1])} | {_median(band[:, 2])} | {len(verified)} "
+                     f"| {_median(verified[:, 3])} | {true_share} |")  # fmt: skip
+    return lines
+
+
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--run", required=True, type=Path, help="a run folder of experiments/run_experiment.py")
@@ -225,13 +291,17 @@ if __name__ == "__main__":
     parser.add_argument("--oracle", action="store_true", help="what ILP(query) knows (see above)")
     parser.add_argument("--min-inliers", type=int, default=30, help="with --oracle: registration's minimum")
     parser.add_argument("--recovered", metavar="TAG", help="selection TAG's new matches (see above)")
+    parser.add_argument("--pairs", type=int, metavar="EVERY", help="two-view verification pair by pair (see above)")
     args = parser.parse_args()
     slices = args.slices.split(",") if args.slices else sorted(p.name for p in (args.run / "evals").iterdir())
     for name in slices:
         print(f"\n## {args.run.name} {name}\n")
-        if args.recovered:
+        if args.recovered or args.pairs:
             try:
-                print("\n".join(recovered(args.run, name, args.recovered)))
+                if args.recovered:
+                    print("\n".join(recovered(args.run, name, args.recovered)))
+                else:
+                    print("\n".join(pair_verification(args.run, name, args.pairs)))
             except InputError as e:
                 sys.exit(f"analysis: error: {e}")
             continue

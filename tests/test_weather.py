@@ -469,6 +469,19 @@ def test_calibrate_runs_the_three_baselines_on_a_world(tmp_path):
     bad = subprocess.run([sys.executable, str(ROOT / "experiments" / "analysis.py"), "--run", str(run),
                           "--recovered", "no-such-selection"], capture_output=True, text=True)  # fmt: skip
     assert bad.returncode != 0 and len(bad.stderr.strip().splitlines()) == 1 and "no-such-selection" in bad.stderr
+    # --pairs: every test query's retrieved pairs, by distance band; verified ones no more than
+    # pairs, their inliers mostly true where the map image is near (tiny's retrieval is easy)
+    pv = subprocess.run([sys.executable, str(ROOT / "experiments" / "analysis.py"), "--run", str(run),
+                         "--pairs", "1"], capture_output=True, text=True)  # fmt: skip
+    assert pv.returncode == 0, pv.stderr[-2000:]
+    bands = [r.strip("| ").split(" | ") for r in pv.stdout.splitlines() if r.startswith("| ") and " m" in r[:16]]
+    pairs_file = (test_slice / "pairs_query_map.txt").read_text().splitlines()
+    assert [b[0] for b in bands] == ["0-5 m", "5-10 m", "10 m or more"]
+    assert sum(int(b[1]) for b in bands) == sum("/cam1/" in r.split(", ")[0] for r in pairs_file if r[0] != "#")
+    assert all(int(b[4]) <= int(b[1]) for b in bands) and int(bands[0][1]) > 0 and float(bands[0][6]) >= 0.5
+    no_map = subprocess.run([sys.executable, str(ROOT / "experiments" / "analysis.py"), "--run", str(tmp_path),
+                             "--slices", "slice0", "--pairs", "1"], capture_output=True, text=True)  # fmt: skip
+    assert no_map.returncode != 0 and len(no_map.stderr.strip().splitlines()) == 1 and "--pairs" in no_map.stderr
     # --oracle correspondences on the finished run: ILP(query) gains selections on every posed
     # correspondence (a superset of the inliers), beside the others; nothing else is redone
     no_corr = calibrate_cli(["--combine", str(run), "--oracle", "correspondences"])
