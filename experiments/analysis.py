@@ -250,25 +250,27 @@ def pair_verification(run, slice_name, every=6, max_error=8.0):
     x = matching_inputs(m, q, read_pairs(sl / "pairs_query_map.txt", q.names, m.names, every_name))
     pair, kp, row, _ = pair_matches(x, LocalizeConfig())
     ok = verified_matches(x, m, q, pair, kp, row, TwoViewConfig())
-    q_rec = {n: (ts, s) for ts, s, n in kapture.flatten(q.kd.records_camera)}
-    m_rec = {n: (ts, s) for ts, s, n in kapture.flatten(m.kd.records_camera)}
-    order = np.argsort(pair, kind="stable")
-    bounds = np.searchsorted(pair[order], np.arange(len(x.pair_q) + 1))
-    stats = []  # per pair: distance, matches, true matches, verified inliers, true among them
-    for p, (i, j) in enumerate(zip(x.pair_q, x.pair_m)):
-        pose, sensor = q.kd.trajectories[q_rec[q.names[i]]], q.kd.sensors[q.sensors[i]]
-        centre = np.asarray(pose.inverse().t).ravel()
-        other = np.asarray(m.kd.trajectories[m_rec[m.names[j]]].inverse().t).ravel()
-        rows = order[bounds[p] : bounds[p + 1]]
-        point = x.m_point[row[rows]]
-        cam = m.points_xyz[np.maximum(point, 0)] @ quaternion.as_rotation_matrix(pose.r).T + np.asarray(pose.t).ravel()
-        fx, fy, cx, cy = (float(v) for v in sensor.camera_params[2:6])  # kapture's PINHOLE: w, h, fx, fy, cx, cy
-        with np.errstate(divide="ignore", invalid="ignore"):
-            uv = np.stack([fx * cam[:, 0] / cam[:, 2] + cx, fy * cam[:, 1] / cam[:, 2] + cy], axis=1)
-        err = np.linalg.norm(uv - x.q_xy[i][kp[rows]], axis=1)
-        true = (point >= 0) & (cam[:, 2] > 0) & (err < max_error)
-        stats.append((np.linalg.norm(centre - other), len(rows), true.sum(), ok[rows].sum(), (ok[rows] & true).sum()))
-    stats = np.array(stats, dtype=np.float64).reshape(-1, 5)
+
+    def poses(kd, names):  # world-to-camera rotations and translations, camera centres
+        rec = {n: (ts, s) for ts, s, n in kapture.flatten(kd.records_camera)}
+        pose = [kd.trajectories[rec[n]] for n in names]
+        rot = np.stack([quaternion.as_rotation_matrix(p.r) for p in pose])
+        return rot, np.stack([np.asarray(p.t).ravel() for p in pose]), np.stack([p.inverse().t.ravel() for p in pose])
+
+    rot, t, centre = poses(q.kd, q.names)
+    _, _, m_centre = poses(m.kd, m.names)
+    # kapture's PINHOLE parameters: width, height, fx, fy, cx, cy
+    fx, fy, cx, cy = np.array([[float(v) for v in q.kd.sensors[s].camera_params[2:6]] for s in q.sensors]).T
+    qi, point = x.pair_q[pair], x.m_point[row]
+    cam = np.einsum("nij,nj->ni", rot[qi], m.points_xyz[np.maximum(point, 0)]) + t[qi]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uv = np.stack([fx[qi] * cam[:, 0] / cam[:, 2] + cx[qi], fy[qi] * cam[:, 1] / cam[:, 2] + cy[qi]], axis=1)
+    xy = np.concatenate(x.q_xy)[np.cumsum([0] + [len(v) for v in x.q_xy])[qi] + kp]
+    true = (point >= 0) & (cam[:, 2] > 0) & (np.linalg.norm(uv - xy, axis=1) < max_error)
+    n = len(x.pair_q)
+    per_pair = [np.bincount(pair, weights=w, minlength=n) for w in (np.ones(len(pair)), true, ok, ok & true)]
+    # per pair: distance, matches, true matches, verified inliers, true among them
+    stats = np.column_stack([np.linalg.norm(centre[x.pair_q] - m_centre[x.pair_m], axis=1), *per_pair])
     lines = [f"| {slice_name}: pairs (every {every}th test query) | pairs | matches | true | verified | inliers "
              "| true among them |", "|---|---|---|---|---|---|---|"]  # fmt: skip
     for lo, hi in BANDS:
@@ -299,9 +301,10 @@ if __name__ == "__main__":
         if args.recovered or args.pairs:
             try:
                 if args.recovered:
-                    print("\n".join(recovered(args.run, name, args.recovered)))
+                    report = recovered(args.run, name, args.recovered)
                 else:
-                    print("\n".join(pair_verification(args.run, name, args.pairs)))
+                    report = pair_verification(args.run, name, args.pairs)
+                print("\n".join(report))
             except InputError as e:
                 sys.exit(f"analysis: error: {e}")
             continue
