@@ -153,6 +153,35 @@ def test_saliency_change_decorrelates_the_query_sessions_saliency():
     assert np.array_equal(base.base, w.base) and np.array_equal(base.saliency, w.saliency)
 
 
+def test_foliage_saliency_spread_gives_leaves_long_tracks_too(tmp_path):
+    """``saliency.foliage`` Beta(a, a): the spread of a leaf's repeatability around its class's mean
+    (sd 1/sqrt(2a + 1)), the knob of probes Z15-Z17. The wider it is, the more of the map's longest
+    tracks are leaves', which ILP(map) keeps and the query seasons do not match."""
+    spread = {"saliency": {"foliage": [1.0, 1.0]}}
+    _, narrow = world({})
+    _, wide = world(spread)
+    leaf = narrow.cls == synth.FOLIAGE
+    assert np.array_equal(leaf, wide.cls == synth.FOLIAGE)
+    assert narrow.saliency[leaf].std() == pytest.approx(1 / np.sqrt(33), rel=0.1)
+    assert wide.saliency[leaf].std() == pytest.approx(1 / np.sqrt(3), rel=0.1)
+    assert wide.saliency[leaf].mean() == pytest.approx(1.0, abs=0.05)
+    stable = np.isin(narrow.cls, (synth.FACADE, synth.POLE))
+    # facades' and poles' draws come before the leaves' and are kept
+    assert np.array_equal(narrow.saliency[stable], wide.saliency[stable])
+
+    def longest_tracks_foliage_share(overrides, out):
+        # dense's detection rates, at which a facade's salient corner outlasts a typical leaf
+        synth.main("tiny", 0, out, overrides=dict(frame_spacing=2.0, detect=synth.presets.DENSE_DETECT, **overrides))
+        with np.load(out / "slice0" / "truth" / "world.npz") as z:
+            cls, counts = z["cls"][z["map_point_world_id"]], z["map_obs_count"]
+        top = np.argsort(-counts, kind="stable")[: len(counts) // 20]
+        return (cls[top] == synth.FOLIAGE).mean()
+
+    wide_top = longest_tracks_foliage_share(spread, tmp_path / "wide")
+    narrow_top = longest_tracks_foliage_share({}, tmp_path / "narrow")
+    assert wide_top > narrow_top + 0.15, (wide_top, narrow_top)  # measured: 0.82 against 0.52
+
+
 def test_depth_noise_grows_the_map_error_with_depth(tmp_path):
     errors = {}
     for noise in (0.0, 0.02):
@@ -355,25 +384,30 @@ def test_calibrate_versus_reads_the_noise_from_the_slices(capsys):
     assert refused.returncode == 2 and "--versus compares with --combine's run folders" in refused.stderr
 
 
-# (config-seed folder, ILP(map)'s cells at the smallest size, ILP(query)'s at (0.25 m, 2°), the mean
-# absolute error, the Random line docs/synthetic-world.md prints)
+# (config-seed folder, its test slices, ILP(map)'s cells at the smallest size, ILP(query)'s at
+# (0.25 m, 2°), the mean absolute error, lines docs/synthetic-world.md prints from them)
 COMMITTED_RECORDS = [
-    ("Z13-900", [0.153, 0.168, 0.192], [0.215, 0.301, 0.369, 0.497], "0.126",
-     "| Random | 0.068 / 0.073 / 0.081 (0.07 / 0.07 / 0.09) |"),
-    ("Z14-900", [0.246, 0.267, 0.303], [0.489, 0.726, 0.811, 0.889], "0.097",
-     "| Random | 0.117 / 0.124 / 0.132 (0.07 / 0.07 / 0.09) |"),
+    ("Z13-900", [1, 2, 3], [0.153, 0.168, 0.192], [0.215, 0.301, 0.369, 0.497], "0.126",
+     ["| mean absolute error ≤ 0.05 | 0.126 |", "| Random | 0.068 / 0.073 / 0.081 (0.07 / 0.07 / 0.09) |"]),
+    ("Z14-900", [1, 2, 3], [0.246, 0.267, 0.303], [0.489, 0.726, 0.811, 0.889], "0.097",
+     ["| mean absolute error ≤ 0.05 | 0.097 |", "| Random | 0.117 / 0.124 / 0.132 (0.07 / 0.07 / 0.09) |"]),
+    ("Z16-900", [2], [0.171, 0.206, 0.271], [0.380, 0.558, 0.691, 0.802], "0.049",
+     ["| Z16 | 0.952 | 0.064 / 0.139 / 0.342 / 0.530 | 0.171 / 0.346 / 0.587 / 0.758 |", "| 0.049 | +0.140 |"]),
+    ("Z17-900", [2], [0.140, 0.160, 0.188], [0.336, 0.566, 0.722, 0.806], "0.040",
+     ["| **Z17** (Random seeds 0-2) | 0.952 | 0.076 / 0.200 / 0.340 / 0.496 |", "| **0.040** | −0.114 |"]),
 ]  # fmt: skip
 
 
 @pytest.mark.parametrize("case", COMMITTED_RECORDS, ids=[c[0] for c in COMMITTED_RECORDS])
 def test_the_committed_calibration_records_give_the_documented_cells(capsys, case):
     """data/calibration/records/: the full-size runs that outlast their machine give, through
-    ``--combine``, the cells docs/synthetic-world.md reports (Z13 and Z14 on world seed 900)."""
+    ``--combine``, the cells docs/synthetic-world.md reports (world seed 900: Z13 and Z14 on the
+    three test slices, the later probes on slice2)."""
     import calibrate
 
-    folder, ilp_map, ilp_query, mae, random_line = case
+    folder, slices, ilp_map, ilp_query, mae, doc_lines = case
     runs = sorted((ROOT / "data" / "calibration" / "records" / folder).glob("calibrate-dense-900-*-slice*"))
-    assert [r.name[-6:] for r in runs] == ["slice1", "slice2", "slice3"]
+    assert [r.name[-6:] for r in runs] == [f"slice{k}" for k in slices]
     report = calibrate.combine(runs, oracle="verified")
     cells = report["cells"]
     assert len(report["at"]) == 4 and np.round(cells["ilp-map"][0], 3).tolist() == ilp_map
@@ -381,8 +415,7 @@ def test_the_committed_calibration_records_give_the_documented_cells(capsys, cas
     doc = (ROOT / "docs" / "synthetic-world.md").read_text()
     line = next(x for x in capsys.readouterr().out.splitlines() if x.startswith("mean absolute error"))
     assert line.startswith(f"mean absolute error over the 36 cells: {mae}")
-    assert f"| mean absolute error ≤ 0.05 | {mae} |" in doc
-    assert random_line in doc
+    assert all(x in doc for x in doc_lines), [x for x in doc_lines if x not in doc]
 
 
 def calibrate_cli(args):
@@ -565,3 +598,36 @@ def test_camera_slice_keeps_the_pairs_of_a_world_paired_by_poses(synth_tiny, tmp
     kept = [r for r in (out / "pairs_query_map.txt").read_text().splitlines() if r[0] != "#"]
     assert kept and kept == [r for r in rows if "/cam1/" in r.split(", ")[1]] and len(kept) < len(rows)
     assert (out / "query").resolve() == (synth_tiny / "slice0" / "query").resolve()
+
+
+def test_screen_map_reads_what_ilp_map_keeps_without_localizing(tmp_path):
+    """experiments/screen_map.py on tiny: the map's size and class shares, and each ILP(map)
+    selection's kpts and stable share, as camera 1's map kapture and the truth file give them; a
+    rerun reuses every stage."""
+    import analysis
+    import screen_map
+
+    from dglmapsparse import kapture_io
+
+    config = tmp_path / "spread.json"
+    config.write_text(json.dumps({"saliency": {"foliage": [1.0, 1.0]}}))
+    out = tmp_path / "screen"
+    report = screen_map.main(str(config), 4, "slice0", out, preset="tiny", fractions=(0.05, 0.2))
+    map_dir = out / "camera_maps" / "slice0" / "map"
+    kmap = kapture_io.load_map(map_dir, descriptor_dtype="float32")
+    count = np.bincount(kmap.obs.point, minlength=len(kmap.points_xyz))
+    cls = analysis.map_classes(out / "world", "slice0", map_dir)
+    assert report["points"] == len(count) and report["obs_per_point"] == pytest.approx(count.mean())
+    assert report["shares"]["foliage"] == pytest.approx(count[cls == synth.FOLIAGE].sum() / count.sum())
+    assert sum(report["shares"].values()) == pytest.approx(1.0)
+    assert [s["points"] for s in report["selections"]] == [round(f * len(count)) for f in (0.05, 0.2)]
+    for row in report["selections"]:
+        sel = out / "selections" / "slice0" / f"ilp-map-{row['points']}-s0.json"
+        ids = np.asarray(sparsify.read_selection(sel).points)
+        assert len(ids) == row["points"] and row["kpts"] == count[ids].sum()
+        stable = np.isin(cls[ids], (synth.FACADE, synth.POLE))
+        assert row["stable"] == pytest.approx(count[ids][stable].sum() / count[ids].sum())
+        assert 0 < row["stable"] and row["stable"] + row["foliage"] <= 1
+    stamp = sel.stat().st_mtime_ns
+    assert screen_map.main(str(config), 4, "slice0", out, preset="tiny", fractions=(0.05, 0.2)) == report
+    assert sel.stat().st_mtime_ns == stamp
