@@ -171,11 +171,12 @@ def test_methods_never_read_the_truth():
 
     # synth/ is the writer: its package docstring describes the file, slices.py writes it
     assert readers("dglmapsparse", "**/*.py") == ["plot_world.py", "synth/__init__.py", "synth/slices.py"]
-    assert readers("experiments", "*") == ["analysis.py", "probe_world.py"]
+    # the analysis scripts (screen_map.py through analysis.py's readers)
+    assert readers("experiments", "*") == ["analysis.py", "probe_world.py", "screen_map.py"]
     # and no pipeline stage imports them
     for p in (ROOT / "dglmapsparse").rglob("*.py"):
         if p.parent.name != "synth" and p.name not in ("plot_world.py", "cli.py"):
-            assert not re.search(r"import .*(plot_world|analysis|probe_world)", p.read_text()), p.name
+            assert not re.search(r"import .*(plot_world|analysis|probe_world|screen_map)", p.read_text()), p.name
 
 
 def test_selections_do_not_depend_on_the_truth_file(tiny, tmp_path):
