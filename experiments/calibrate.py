@@ -116,6 +116,13 @@ def write_world(world, preset, seed, overrides, config, only=None):
         (tmp / "world.json").write_text(to_json(info, indent=1) + "\n")
 
 
+def camera_topk(info):
+    """Pairs per test query on camera 1's map, from the world's world.json: retrieved anew among its
+    images (top k) where the world retrieves, or None: the world's own pairs (a world paired by poses)."""
+    look = info["config"]["retrieval"]
+    return look["query_topk"] if look["pairs"] == "retrieval" else None
+
+
 def run_world(out, preset, seed, overrides, config, selection_seeds, conf, random_fractions, ilp_fractions,
               only=None, screen=False, test_map="camera", oracle="inliers"):  # fmt: skip
     """Write one world (or its slices ``only``) and evaluate the three baselines on its test
@@ -129,8 +136,7 @@ def run_world(out, preset, seed, overrides, config, selection_seeds, conf, rando
     for name in [s for s in test_slices(world) if not only or s in only]:
         sl, loc, gdir = world / name, out / "localized" / name / "test", out / "graphs" / name
         if test_map == "camera":  # the paper's: camera 1's map images make the test map
-            look = info["config"]["retrieval"]
-            topk = look["query_topk"] if look["pairs"] == "retrieval" else None
+            topk = camera_topk(info)
             sl = out / "camera_maps" / name
             stage(
                 f"camera-1 map of {name}", sl, lambda: baselines.camera_slice(world / name, sl, "cam1", topk), timings

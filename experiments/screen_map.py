@@ -19,13 +19,14 @@ May import: dglmapsparse, analysis, baselines, calibrate.
 """
 
 import argparse
+import json
 import sys
 from pathlib import Path
 
 import numpy as np
 from analysis import graph_classes, point_geometry
 from baselines import camera_slice
-from calibrate import write_world
+from calibrate import camera_topk, write_world
 
 from dglmapsparse import graph, select_points, sparsify, synth
 from dglmapsparse.io_utils import InputError
@@ -40,8 +41,7 @@ def main(config, seed, slice_name, out, preset="dense", fractions=FRACTIONS):
     if not world.exists():
         write_world(world, preset, seed, None, config, only=[slice_name])
     if not sl.exists():
-        look = synth.world_config(preset, None, config).retrieval  # calibrate.py's pairing of the camera map
-        camera_slice(world / slice_name, sl, "cam1", look.query_topk if look.pairs == "retrieval" else None)
+        camera_slice(world / slice_name, sl, "cam1", camera_topk(json.loads((world / "world.json").read_text())))
     if not gdir.exists():
         graph.main(sl / "map", gdir, {}, splits=["cam1=test"])
     cls = graph_classes(out, slice_name)
