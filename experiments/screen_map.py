@@ -7,10 +7,12 @@ It writes one slice of the world (``calibrate.write_world``), camera 1's map of 
 test map, ``baselines.camera_slice``), its graph, and ILP(map)'s selections at the given shares of
 the points. Then it prints the map's size (points, observations per point, kpts per map image),
 each class's share of the map's kpts, and per selection its kpts, mean track length and the
-kpts-weighted share of stable (facade, pole) and foliage points. A run takes minutes where a
-calibration takes most of an hour, because ILP(map) reads the map alone. So a knob of the map side
-(``saliency``, ``detect``, densities) can be read for what ILP(map) makes of it before a full
-calibration (docs/synthetic-world.md, "Z15-Z18"). A rerun on the same ``--out`` reuses every stage.
+kpts-weighted share of stable (facade, pole) and foliage points, the kpts-weighted depth (from the
+observing map cameras) and the share of kpts beyond 20 m, for the map and each selection. A run
+takes minutes where a calibration takes most of an hour, because ILP(map) reads the map alone. So a
+knob of the map side (``saliency``, ``detect``, densities, ``camera_yaw_deg``) can be read for what
+ILP(map) makes of it before a full calibration (docs/synthetic-world.md, "Z15-Z18"). A rerun on
+the same ``--out`` reuses every stage.
 
 An analysis script: it reads the slice's ``truth/world.npz`` (the class of every map point), which
 no method may read. No GNN runs here.
@@ -45,14 +47,18 @@ def main(config, seed, slice_name, out, preset="dense", fractions=FRACTIONS):
     if not gdir.exists():
         graph.main(sl / "map", gdir, {}, splits=["cam1=test"])
     cls = graph_classes(out, slice_name)
-    count, _, _, visibility = point_geometry(gdir)
+    count, depth, _, visibility = point_geometry(gdir)
     kpts, n_images = int(count.sum()), visibility.shape[0]
     shares = {c: float(count[cls == k].sum() / kpts) for k, c in enumerate(synth.CLASSES)}
-    report = dict(points=len(count), obs_per_point=kpts / len(count), kpts_per_image=kpts / n_images, shares=shares)
+    report = dict(points=len(count), obs_per_point=kpts / len(count), kpts_per_image=kpts / n_images, shares=shares,
+                  depth=float((count * depth).sum() / kpts), far=float(count[depth > 20].sum() / kpts))  # fmt: skip
     lines = [f"{config or preset}, world seed {seed}, {slice_name}, camera 1's map: {len(count):,} points, "
              f"{report['obs_per_point']:.2f} observations per point, {report['kpts_per_image']:,.0f} kpts per map "
-             "image; kpts " + ", ".join(f"{c} {s:.2f}" for c, s in shares.items())]  # fmt: skip
-    lines += ["| ILP(map) | kpts | % of the map's | track length | stable share | foliage share |", "|---" * 6 + "|"]
+             "image; kpts " + ", ".join(f"{c} {s:.2f}" for c, s in shares.items())
+             + f"; depth {report['depth']:.1f} m, beyond 20 m {report['far']:.2f}"]  # fmt: skip
+    head = ["ILP(map)", "kpts", "% of the map's", "track length", "stable share", "foliage share", "depth (m)",
+            "beyond 20 m"]  # fmt: skip
+    lines += ["| " + " | ".join(head) + " |", "|---" * len(head) + "|"]
     report["selections"] = []
     for fraction in fractions:
         budget = max(1, int(round(fraction * len(count))))
@@ -63,10 +69,13 @@ def main(config, seed, slice_name, out, preset="dense", fractions=FRACTIONS):
         w = count[ids]
         row = dict(points=budget, kpts=int(w.sum()), track=float(w.mean()),
                    stable=float(w[np.isin(cls[ids], (synth.FACADE, synth.POLE))].sum() / w.sum()),
-                   foliage=float(w[cls[ids] == synth.FOLIAGE].sum() / w.sum()))  # fmt: skip
+                   foliage=float(w[cls[ids] == synth.FOLIAGE].sum() / w.sum()),
+                   depth=float((w * depth[ids]).sum() / w.sum()),
+                   far=float(w[depth[ids] > 20].sum() / w.sum()))  # fmt: skip
         report["selections"].append(row)
         lines.append(f"| {budget:,} points | {row['kpts']:,} | {100 * row['kpts'] / kpts:.2f} | {row['track']:.1f} | "
-                     f"{row['stable']:.2f} | {row['foliage']:.2f} |")  # fmt: skip
+                     f"{row['stable']:.2f} | {row['foliage']:.2f} | {row['depth']:.1f} | "
+                     f"{row['far']:.2f} |")  # fmt: skip
     print("\n".join(lines), flush=True)
     return report
 

@@ -359,12 +359,13 @@ FROZEN = {
     # neutral values, which change no byte of any world (FROZEN_TINY_FILES unchanged, and
     # tests/test_weather.py); hence new digests of the same worlds, at the same version. 2026-12-24:
     # again for weather.image_share and weather.point_spread at 0, which draw nothing (tests/test_weather.py),
-    # and for street_margin, weather.keypoints and weather.distractor_look at 0, which build and draw as before
+    # and for street_margin, weather.keypoints and weather.distractor_look at 0, which build and draw as before.
+    # 2026-12-25: again for camera_yaw_deg at 0, which turns no camera (the same draws, tests/test_weather.py)
     "version": 3,
-    "small": "e88bcf8f7377d3915de6a51708751f72bdcb1a63e215eb64c4b50a9bf18828a6",
-    "tiny": "96255fbb45d4535d46ce094edd925eed5e48ff51e07dfd5b95dbc9111ea91887",
-    "paper": "c94fce6d798c0091759fba1d9c08a5852f9d0ecf7fc3bf0d5d518542452a2c09",
-    "dense": "4577adca56022a0277dab12da89ff82ed0005f028d7c0312624bdb8c24ceb381",  # world fixed 2026-12-18
+    "small": "ad2d5bf5f4077e1afa6bdb5928ab9819684b8bcd8f9c1789dcd6b503b86b2a05",
+    "tiny": "aa18df0cac5e00badf4452d45bdd2b8a29e55c1e25b1a85dd70d8ec8733fdd35",
+    "paper": "ff34e1660e4b4f74c75edaa8fe45a6ed2d1b9799944ee6ecc7b2df888e9f357f",
+    "dense": "62dde7fdebcf32aeba7ef1c1ad6c8c504bfeaa84d74e45d5a556b9ed1b970723",  # world fixed 2026-12-18
 }
 FROZEN_SLICES = {"small": 3, "tiny": 1, "paper": 1, "dense": 4}
 

@@ -286,6 +286,28 @@ def test_street_margin_builds_the_street_past_the_slice():
     assert end_over_middle(conf, w) < 0.75 and end_over_middle(wide_conf, wide) > 0.85
 
 
+def test_cameras_turned_ahead_see_the_far_street():
+    """camera_yaw_deg: both side cameras turn toward the driving direction (+x) by that angle, from
+    the same centres and with the same jitter, and then detect points farther away; at 0 they look
+    square to the street."""
+    conf, w = world({"street_length": 60.0, "street_margin": 30.0})
+    ahead_conf = synth.world_config("tiny", {"street_length": 60.0, "street_margin": 30.0, "camera_yaw_deg": 45.0})
+    tree = cKDTree(w.xyz)
+    depth = {}
+    for c in (conf, ahead_conf):
+        frames = synth.session_cameras(c, np.random.default_rng(2))
+        fwd = np.array([R[2] for _, R, _ in frames])
+        side = np.array([1.0 if cam == 0 else -1.0 for _, _, cam in frames])
+        turn = np.degrees(np.arctan2(fwd[:, 0], fwd[:, 1] * side))  # from square to the side, + toward +x
+        assert np.mean(turn) == pytest.approx(c.camera_yaw_deg, abs=1.5) and np.std(turn) < 2 * c.yaw_jitter_deg
+        rng = np.random.default_rng(3)
+        depth[c.camera_yaw_deg] = np.concatenate([synth.detect(w, tree, c, x, R, 0, rng)[2] for x, R, _ in frames])
+    plain = synth.session_cameras(conf, np.random.default_rng(2))
+    ahead = synth.session_cameras(ahead_conf, np.random.default_rng(2))
+    assert all(np.array_equal(a[0], b[0]) for a, b in zip(plain, ahead))
+    assert np.mean(depth[45.0] > 20) > 2 * np.mean(depth[0.0] > 20)
+
+
 def test_a_world_from_before_a_knob_is_still_the_same_world(tmp_path):
     """A world.json written before a knob existed lacks its field; at the knob's neutral default it
     is the same world and is reused, and any other difference is still refused."""
@@ -293,7 +315,7 @@ def test_a_world_from_before_a_knob_is_still_the_same_world(tmp_path):
     info = dict(version=synth.WORLD_VERSION, preset="tiny", seed=3, config=json.loads(json.dumps(asdict(conf))))
     for knob in ("image_share", "point_spread", "keypoints", "distractor_look"):
         del info["config"]["weather"][knob]
-    del info["config"]["depth_noise"], info["config"]["street_margin"]
+    del info["config"]["depth_noise"], info["config"]["street_margin"], info["config"]["camera_yaw_deg"]
     (tmp_path / "world.json").write_text(json.dumps(info))
     synth.check_same_world(tmp_path, "tiny", 3)
     with pytest.raises(InputError, match=r"differs from the one asked for \(config\)"):
@@ -315,6 +337,7 @@ def test_a_world_from_before_a_knob_is_still_the_same_world(tmp_path):
         ({"weather": {"class_change": {"tree": 1.0}}}, "weather.class_change.tree: unknown key"),
         ({"view_scale_deg": 0}, "view_scale_deg must be > 0"),
         ({"street_margin": -5}, "street_margin: -5 m; the street cannot stop before the slice"),
+        ({"camera_yaw_deg": 90}, "camera_yaw_deg: 90; a camera turned ahead lies in [0, 90) degrees"),
     ],
 )
 def test_bad_weather_is_one_line(tmp_path, values, message):
@@ -620,6 +643,11 @@ def test_screen_map_reads_what_ilp_map_keeps_without_localizing(tmp_path):
     assert report["points"] == len(count) and report["obs_per_point"] == pytest.approx(count.mean())
     assert report["shares"]["foliage"] == pytest.approx(count[cls == synth.FOLIAGE].sum() / count.sum())
     assert sum(report["shares"].values()) == pytest.approx(1.0)
+    centre = kmap.images.center[kmap.obs.image]
+    obs_depth = np.linalg.norm(kmap.points_xyz[kmap.obs.point] - centre, axis=1)
+    assert report["depth"] == pytest.approx(obs_depth.mean(), rel=1e-4)
+    point_depth = np.bincount(kmap.obs.point, obs_depth, minlength=len(count)) / np.maximum(count, 1)
+    assert report["far"] == pytest.approx(count[point_depth > 20].sum() / count.sum())
     assert [s["points"] for s in report["selections"]] == [round(f * len(count)) for f in (0.05, 0.2)]
     for row in report["selections"]:
         sel = out / "selections" / "slice0" / f"ilp-map-{row['points']}-s0.json"

@@ -140,6 +140,10 @@ class WorldConfig:
     lane_offset: float = 1.5
     lane_jitter: float = 0.4
     yaw_jitter_deg: float = 4.0
+    # degrees each camera is turned from its side toward the driving direction (version 4): a car's
+    # side cameras that look obliquely ahead see the street's far stretch from many frames, so that
+    # the longest tracks are far points; 0: version 3's cameras, square to the street
+    camera_yaw_deg: float = 0.0
     pitch_deg: float = 8.0  # looking slightly up, at the facades
     max_range: float = 40.0
     ground_range: float = 12.0  # ground texture is resolvable only this close
@@ -304,6 +308,10 @@ def check(conf: WorldConfig, source) -> WorldConfig:
         raise InputError(source, "facade_repeat must lie in [0, 1], facade_period be > 0, repeat_spread >= 0")
     if conf.view_scale_deg <= 0:
         raise InputError(source, "view_scale_deg must be > 0")
+    if not 0 <= conf.camera_yaw_deg < 90:
+        raise InputError(
+            source, f"camera_yaw_deg: {conf.camera_yaw_deg:g}; a camera turned ahead lies in [0, 90) degrees"
+        )
     if conf.street_margin < 0:
         raise InputError(source, f"street_margin: {conf.street_margin:g} m; the street cannot stop before the slice")
     if set(w.class_change) != set(CLASSES) or min(w.class_change.values()) < 0:

@@ -210,7 +210,8 @@ def session_cameras(conf: WorldConfig, rng):
     for xi in x:
         centre = np.array([xi, lane + rng.normal(0, 0.1), conf.cam_height])
         for cam, side in enumerate((1.0, -1.0)):
-            yaw = np.deg2rad(rng.normal(0, conf.yaw_jitter_deg))
+            # rotation() turns side -1's camera backward for a positive yaw: ahead is side x yaw
+            yaw = np.deg2rad(side * conf.camera_yaw_deg + rng.normal(0, conf.yaw_jitter_deg))
             frames.append((centre, rotation(yaw, np.deg2rad(conf.pitch_deg), side), cam))
     return frames
 
