@@ -20,8 +20,9 @@ inliers (COLMAP's ``image_registrator`` defaults ask 30, ``kapture_pycolmap_loca
 
 ``--recovered TAG`` localizes the test queries once more on selection TAG's sparse map (of a
 ``calibrate.py`` run's camera-1 map) and reports, for the queries it localizes within
-(0.25 m, 2°) and for the others, their inliers and how many of them (same query, same point)
-were inliers on the full map: what a sparse map matches that the full map did not.
+(0.25 m, 2°), those only within (5 m, 10°) and the others, their inliers and how many of them
+(same query, same point) were inliers on the full map: what a sparse map matches that the full
+map did not.
 
 ``--pairs EVERY`` measures two-view verification pair by pair on a ``calibrate.py`` run's camera-1
 map, for every EVERY-th test query: each retrieved pair's distance (true camera centres), its
@@ -196,7 +197,8 @@ def coverage(run, slice_name, min_inliers=30):
 
 def recovered(run, slice_name, tag):
     """Markdown: the inliers of the test queries on selection ``tag``'s sparse map, split by whether
-    the query is localized within (0.25 m, 2°), and the share of them that were full-map inliers."""
+    the query is localized within (0.25 m, 2°), only within (5 m, 10°) (a coarse pose) or neither,
+    and the share of them that were full-map inliers."""
     run = Path(run)
     sl = run / "camera_maps" / slice_name
     if not (sl / "map").is_dir():
@@ -208,13 +210,19 @@ def recovered(run, slice_name, tag):
         sparsify.main(sl / "map", run / "selections" / slice_name / f"{tag}.json", sparse)
         source = np.loadtxt(sparse / "source_point_ids.txt", dtype=np.int64, ndmin=1)
         loc, _, q = localize.localize(sparse, sl / "query", sl / "pairs_query_map.txt", sensors=[baselines.CAMERAS[1]])
-    t, r = evaluate.THRESHOLDS["0.25m_2deg"]
     errors = evaluate.pose_errors(loc, q, evaluate.ground_truth_names(q))
-    good = {name for name, (pos, rot) in errors.items() if pos <= t and rot <= r}
+
+    def within(key):
+        t, r = evaluate.THRESHOLDS[key]
+        return {name for name, (pos, rot) in errors.items() if pos <= t and rot <= r}
+
+    good, coarse = within("0.25m_2deg"), within("5m_10deg") - within("0.25m_2deg")
     names = np.asarray(loc.names)[loc.inliers["query"]]
     was_known = np.array([(n, p) in known for n, p in zip(names.tolist(), source[loc.inliers["point"]].tolist())])
     lines = [f"| {tag}: test queries | count | inliers per query | of them full-map inliers |", "|---|---|---|---|"]
-    for label, group in (("within (0.25 m, 2°)", good), ("the others", set(loc.names) - good)):
+    groups = (("within (0.25 m, 2°)", good), ("within (5 m, 10°) only", coarse),
+              ("the others", set(loc.names) - good - coarse))  # fmt: skip
+    for label, group in groups:
         mine = np.isin(names, list(group))
         n = max(len(group), 1)
         lines.append(f"| {label} | {len(group)} | {mine.sum() / n:.1f} | {was_known[mine].sum() / n:.1f} |")

@@ -418,18 +418,24 @@ COMMITTED_RECORDS = [
      ["| Z16 | 0.952 | 0.064 / 0.139 / 0.342 / 0.530 | 0.171 / 0.346 / 0.587 / 0.758 |", "| 0.049 | +0.140 |"]),
     ("Z17-900", [2], [0.140, 0.160, 0.188], [0.336, 0.566, 0.722, 0.806], "0.040",
      ["| **Z17** (Random seeds 0-2) | 0.952 | 0.076 / 0.200 / 0.340 / 0.496 |", "| **0.040** | −0.114 |"]),
+    ("Z17-900", [1, 2, 3], [0.147, 0.162, 0.194], [0.372, 0.602, 0.698, 0.802], "0.043",
+     ["| Random (seeds 0-2) | 0.092 / 0.104 / 0.113 (0.07 / 0.07 / 0.09) |",
+      "| ILP(query)/ILP(map) within 25 % of 1.60 | 2.54 (+59 %) | no |"]),
 ]  # fmt: skip
 
 
-@pytest.mark.parametrize("case", COMMITTED_RECORDS, ids=[c[0] for c in COMMITTED_RECORDS])
+@pytest.mark.parametrize(
+    "case", COMMITTED_RECORDS, ids=[f"{c[0]}-slices{''.join(map(str, c[1]))}" for c in COMMITTED_RECORDS]
+)
 def test_the_committed_calibration_records_give_the_documented_cells(capsys, case):
     """data/calibration/records/: the full-size runs that outlast their machine give, through
     ``--combine``, the cells docs/synthetic-world.md reports (world seed 900: Z13 and Z14 on the
-    three test slices, the later probes on slice2)."""
+    three test slices, the later probes on slice2, Z17 also on the three)."""
     import calibrate
 
     folder, slices, ilp_map, ilp_query, mae, doc_lines = case
     runs = sorted((ROOT / "data" / "calibration" / "records" / folder).glob("calibrate-dense-900-*-slice*"))
+    runs = [r for r in runs if r.name[-6:] in [f"slice{k}" for k in slices]]
     assert [r.name[-6:] for r in runs] == [f"slice{k}" for k in slices]
     report = calibrate.combine(runs, oracle="verified")
     cells = report["cells"]
@@ -514,7 +520,7 @@ def test_calibrate_runs_the_three_baselines_on_a_world(tmp_path):
     row = next(r for r in analysis.stdout.splitlines() if r.startswith("| ilp-query-")).split(" | ")
     sel = sparsify.read_selection(run / "selections" / "slice0" / f"{row[0][2:]}.json").points
     assert float(row[4]) == pytest.approx(np.isin(q["point"], sel).sum() / len(sel), abs=0.006)
-    # --recovered: every test query in one of the two groups; no more known inliers than inliers;
+    # --recovered: every test query in one of the three groups; no more known inliers than inliers;
     # ILP(query)'s points are full-map inliers of its queries, and they match again
     rec = subprocess.run([sys.executable, str(ROOT / "experiments" / "analysis.py"), "--run", str(run),
                           "--recovered", row[0][2:]], capture_output=True, text=True)  # fmt: skip
