@@ -216,7 +216,8 @@ def recovered(run, slice_name, tag):
         t, r = evaluate.THRESHOLDS[key]
         return {name for name, (pos, rot) in errors.items() if pos <= t and rot <= r}
 
-    good, coarse = within("0.25m_2deg"), within("5m_10deg") - within("0.25m_2deg")
+    good = within("0.25m_2deg")
+    coarse = within("5m_10deg") - good
     names = np.asarray(loc.names)[loc.inliers["query"]]
     was_known = np.array([(n, p) in known for n, p in zip(names.tolist(), source[loc.inliers["point"]].tolist())])
     lines = [f"| {tag}: test queries | count | inliers per query | of them full-map inliers |", "|---|---|---|---|"]

@@ -293,18 +293,17 @@ def test_cameras_turned_ahead_see_the_far_street():
     conf, w = world({"street_length": 60.0, "street_margin": 30.0})
     ahead_conf = synth.world_config("tiny", {"street_length": 60.0, "street_margin": 30.0, "camera_yaw_deg": 45.0})
     tree = cKDTree(w.xyz)
-    depth = {}
+    depth, centres = {}, []
     for c in (conf, ahead_conf):
         frames = synth.session_cameras(c, np.random.default_rng(2))
+        centres.append(np.array([x for x, _, _ in frames]))
         fwd = np.array([R[2] for _, R, _ in frames])
         side = np.array([1.0 if cam == 0 else -1.0 for _, _, cam in frames])
         turn = np.degrees(np.arctan2(fwd[:, 0], fwd[:, 1] * side))  # from square to the side, + toward +x
         assert np.mean(turn) == pytest.approx(c.camera_yaw_deg, abs=1.5) and np.std(turn) < 2 * c.yaw_jitter_deg
         rng = np.random.default_rng(3)
         depth[c.camera_yaw_deg] = np.concatenate([synth.detect(w, tree, c, x, R, 0, rng)[2] for x, R, _ in frames])
-    plain = synth.session_cameras(conf, np.random.default_rng(2))
-    ahead = synth.session_cameras(ahead_conf, np.random.default_rng(2))
-    assert all(np.array_equal(a[0], b[0]) for a, b in zip(plain, ahead))
+    assert np.array_equal(*centres)
     assert np.mean(depth[45.0] > 20) > 2 * np.mean(depth[0.0] > 20)
 
 
