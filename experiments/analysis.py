@@ -220,14 +220,38 @@ def recovered(run, slice_name, tag):
     coarse = within("5m_10deg") - good
     names = np.asarray(loc.names)[loc.inliers["query"]]
     was_known = np.array([(n, p) in known for n, p in zip(names.tolist(), source[loc.inliers["point"]].tolist())])
-    lines = [f"| {tag}: test queries | count | inliers per query | of them full-map inliers |", "|---|---|---|---|"]
+    spread = inlier_spread(loc, q)
+    lines = [f"| {tag}: test queries | count | inliers per query | of them full-map inliers | inliers' spread (px) |",
+             "|---|---|---|---|---|"]  # fmt: skip
     groups = (("within (0.25 m, 2°)", good), ("within (5 m, 10°) only", coarse),
               ("the others", set(loc.names) - good - coarse))  # fmt: skip
     for label, group in groups:
         mine = np.isin(names, list(group))
         n = max(len(group), 1)
-        lines.append(f"| {label} | {len(group)} | {mine.sum() / n:.1f} | {was_known[mine].sum() / n:.1f} |")
+        spreads = [spread[name] for name in group if name in spread]
+        lines.append(f"| {label} | {len(group)} | {mine.sum() / n:.1f} | {was_known[mine].sum() / n:.1f} | "
+                     f"{_median(spreads)} |")  # fmt: skip
     return lines
+
+
+def inlier_spread(loc, q):
+    """{query name: how far its inliers extend across the image in their narrowest direction (px,
+    the sd along the covariance's minor axis)}: a pose from inliers gathered in one place, or on one
+    line (a pole), is badly conditioned however many they are."""
+    from dglmapsparse.localize.inputs import _read_query_features
+
+    xy, _ = _read_query_features(q)
+    out = {}
+    for i, name in enumerate(q.names):
+        mine = loc.inliers["query"] == i
+        if mine.sum() >= 3:
+            out[name] = narrowest_sd(xy[i][loc.inliers["keypoint"][mine]])
+    return out
+
+
+def narrowest_sd(uv):
+    """The sd of (n, 2) pixels along their covariance's minor axis (0 for points on one line)."""
+    return float(np.sqrt(max(np.linalg.eigvalsh(np.cov(np.asarray(uv, float).T))[0], 0.0)))
 
 
 def _median(values):

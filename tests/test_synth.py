@@ -360,12 +360,13 @@ FROZEN = {
     # tests/test_weather.py); hence new digests of the same worlds, at the same version. 2026-12-24:
     # again for weather.image_share and weather.point_spread at 0, which draw nothing (tests/test_weather.py),
     # and for street_margin, weather.keypoints and weather.distractor_look at 0, which build and draw as before.
-    # 2026-12-25: again for camera_yaw_deg at 0, which turns no camera (the same draws, tests/test_weather.py)
+    # 2026-12-25: again for camera_yaw_deg at 0, which turns no camera (the same draws, tests/test_weather.py),
+    # and for saliency_patch at 0, which draws nothing (tests/test_weather.py)
     "version": 3,
-    "small": "ad2d5bf5f4077e1afa6bdb5928ab9819684b8bcd8f9c1789dcd6b503b86b2a05",
-    "tiny": "aa18df0cac5e00badf4452d45bdd2b8a29e55c1e25b1a85dd70d8ec8733fdd35",
-    "paper": "ff34e1660e4b4f74c75edaa8fe45a6ed2d1b9799944ee6ecc7b2df888e9f357f",
-    "dense": "62dde7fdebcf32aeba7ef1c1ad6c8c504bfeaa84d74e45d5a556b9ed1b970723",  # world fixed 2026-12-18
+    "small": "2be388bb8c5f4d92b8dddd81a06647df38f58e512361b55b8d08ad08428f2976",
+    "tiny": "8f07fec883d07e791d4f6997218a63de20f71e273574208ba28ffdc1471a01ff",
+    "paper": "05c16d5f5a353d503220380e2fc151c03d84efdad76969ed888d6a05a7402f21",
+    "dense": "2239ff79922129c49828bee59929bae383580fe0845d0b03734f806b36e7d9da",  # world fixed 2026-12-18
 }
 FROZEN_SLICES = {"small": 3, "tiny": 1, "paper": 1, "dense": 4}
 

@@ -153,6 +153,45 @@ def test_saliency_change_decorrelates_the_query_sessions_saliency():
     assert np.array_equal(base.base, w.base) and np.array_equal(base.saliency, w.saliency)
 
 
+def test_saliency_patches_make_neighbours_alike_and_keep_each_class_beta():
+    """saliency_patch / saliency_patch_share: neighbouring points share their saliency (a textured
+    panel is salient as a whole), points far apart do not, and every class keeps its Beta."""
+    more = {"facade_density": 6.0}  # enough facade points for the correlations
+    _, base = world(more)
+    conf, w = world({"saliency_patch": 2.0, "saliency_patch_share": 0.8, **more})
+    assert np.array_equal(base.base, w.base) and np.array_equal(base.cls, w.cls)  # drawn last
+    tree = cKDTree(w.xyz)
+    probe = np.flatnonzero(w.cls == synth.FACADE)
+    _, near = tree.query(w.xyz[probe], k=2)  # each facade point's nearest other point (a few dm away)
+    keep = w.cls[near[:, 1]] == synth.FACADE
+    far = np.random.default_rng(0).permutation(probe)
+    for s, expect in ((base.saliency, (-0.1, 0.1)), (w.saliency, (0.5, 1.0))):
+        rank = np.argsort(np.argsort(s))  # Spearman: the Beta's skew does not matter
+        r = np.corrcoef(rank[probe[keep]], rank[near[keep, 1]])[0, 1]
+        assert expect[0] < r < expect[1], r
+        assert abs(np.corrcoef(rank[probe], rank[far])[0, 1]) < 0.1
+    # the class's Beta, relative to its mean, is kept where the class spans many patches (a street's
+    # few poles and cars sample the field at few places, so their mean moves from world to world)
+    for name in ("facade", "foliage", "ground"):
+        a, b = conf.saliency[name]
+        pick = w.cls == synth.CLASSES.index(name)
+        assert w.saliency[pick].mean() == pytest.approx(1.0, abs=0.1), name
+        sd = np.sqrt(a * b / ((a + b) ** 2 * (a + b + 1))) * (a + b) / a
+        assert w.saliency[pick].std() == pytest.approx(sd, rel=0.15), name
+
+
+def test_inlier_spread_is_the_narrowest_extent():
+    """analysis.py --recovered's spread: points on one line (a pole) have none, however long the
+    line; a square of side a has a / sqrt(12) in every direction."""
+    import analysis
+
+    line = np.c_[np.linspace(0, 400, 20), np.linspace(100, 300, 20)]
+    assert analysis.narrowest_sd(line) < 1e-6
+    grid = np.stack(np.meshgrid(np.linspace(0, 120, 61), np.linspace(0, 120, 61)), -1).reshape(-1, 2)
+    assert analysis.narrowest_sd(grid) == pytest.approx(120 / np.sqrt(12), rel=0.05)
+    assert analysis.narrowest_sd(grid * [1, 0.25]) == pytest.approx(30 / np.sqrt(12), rel=0.05)
+
+
 def test_foliage_saliency_spread_gives_leaves_long_tracks_too(tmp_path):
     """``saliency.foliage`` Beta(a, a): the spread of a leaf's repeatability around its class's mean
     (sd 1/sqrt(2a + 1)), the knob of probes Z15-Z17. The wider it is, the more of the map's longest
@@ -315,6 +354,7 @@ def test_a_world_from_before_a_knob_is_still_the_same_world(tmp_path):
     for knob in ("image_share", "point_spread", "keypoints", "distractor_look"):
         del info["config"]["weather"][knob]
     del info["config"]["depth_noise"], info["config"]["street_margin"], info["config"]["camera_yaw_deg"]
+    del info["config"]["saliency_patch"], info["config"]["saliency_patch_share"]
     (tmp_path / "world.json").write_text(json.dumps(info))
     synth.check_same_world(tmp_path, "tiny", 3)
     with pytest.raises(InputError, match=r"differs from the one asked for \(config\)"):
@@ -337,6 +377,8 @@ def test_a_world_from_before_a_knob_is_still_the_same_world(tmp_path):
         ({"view_scale_deg": 0}, "view_scale_deg must be > 0"),
         ({"street_margin": -5}, "street_margin: -5 m; the street cannot stop before the slice"),
         ({"camera_yaw_deg": 90}, "camera_yaw_deg: 90; a camera turned ahead lies in [0, 90) degrees"),
+        ({"saliency_patch": -1}, "saliency_patch: -1 m must be >= 0 and saliency_patch_share: 0 lie in [0, 1)"),
+        ({"saliency_patch_share": 1}, "saliency_patch: 0 m must be >= 0 and saliency_patch_share: 1 lie in [0, 1)"),
     ],
 )
 def test_bad_weather_is_one_line(tmp_path, values, message):
@@ -528,7 +570,7 @@ def test_calibrate_runs_the_three_baselines_on_a_world(tmp_path):
     assert rec.returncode == 0, rec.stderr[-2000:]
     groups = [r.strip("| ").split(" | ") for r in rec.stdout.splitlines() if r.startswith(("| within", "| the others"))]
     assert sum(int(g[1]) for g in groups) == len(q["image_names"]) and all(float(g[3]) <= float(g[2]) for g in groups)
-    assert int(groups[0][1]) == 0 or float(groups[0][3]) > 0
+    assert int(groups[0][1]) == 0 or (float(groups[0][3]) > 0 and float(groups[0][4]) > 0)
     bad = subprocess.run([sys.executable, str(ROOT / "experiments" / "analysis.py"), "--run", str(run),
                           "--recovered", "no-such-selection"], capture_output=True, text=True)  # fmt: skip
     assert bad.returncode != 0 and len(bad.stderr.strip().splitlines()) == 1 and "no-such-selection" in bad.stderr

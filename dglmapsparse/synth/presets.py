@@ -203,6 +203,14 @@ class WorldConfig:
             facade=(0.5, 1.0), pole=(0.5, 1.0), foliage=(16.0, 16.0), ground=(0.5, 1.0), car=(0.5, 1.0)
         )
     )  # Beta(a, b) per class
+    # Texture comes in patches (version 4): a brick panel, a shop sign, a window bay or a well-lit
+    # stretch of pavement is salient as a whole, so neighbouring points share their repeatability.
+    # saliency_patch_share of each point's saliency (as a Gaussian copula, so that every class keeps
+    # its Beta) is a smooth field over space with correlation length saliency_patch m; then the
+    # points a selection keeps for their long tracks gather in a few patches of an image, and a pose
+    # from a few of them is less well conditioned; 0: every point's own, as version 3
+    saliency_patch: float = 0.0
+    saliency_patch_share: float = 0.0
     distractor_ratio: float = 0.15  # unmatched keypoints per detected one
     seasons: Dict[str, Season] = field(default_factory=_seasons)
     appearance: Appearance = field(default_factory=Appearance)
@@ -306,6 +314,11 @@ def check(conf: WorldConfig, source) -> WorldConfig:
         )  # fmt: skip
     if not 0 <= conf.facade_repeat <= 1 or conf.facade_period <= 0 or conf.repeat_spread < 0:
         raise InputError(source, "facade_repeat must lie in [0, 1], facade_period be > 0, repeat_spread >= 0")
+    if conf.saliency_patch < 0 or not 0 <= conf.saliency_patch_share < 1:
+        raise InputError(
+            source, f"saliency_patch: {conf.saliency_patch:g} m must be >= 0 and saliency_patch_share: "
+            f"{conf.saliency_patch_share:g} lie in [0, 1)",
+        )  # fmt: skip
     if conf.view_scale_deg <= 0:
         raise InputError(source, "view_scale_deg must be > 0")
     if not 0 <= conf.camera_yaw_deg < 90:

@@ -146,6 +146,11 @@ def make_world(conf: WorldConfig, rng) -> World:
     motif = motif_points(xyz, cls, conf, rng) if conf.facade_repeat > 0 else None
     if motif is not None:
         base = repeated_facades(base, motif, conf, rng)
+    if conf.saliency_patch > 0 and conf.saliency_patch_share > 0:  # the last draw, as above
+        field_ = smooth_field(xyz, conf.saliency_patch, rng)
+        saliency = patched_saliency(saliency, cls, field_, conf)
+        if query_saliency is not None:
+            query_saliency = (1 - mix) * saliency[:, None] + mix * redrawn
     crowns = np.array(crowns).reshape(-1, 4)
     return World(xyz, cls, alive, base, crowns, own_crown, seasons, saliency, query_saliency, view_words, motif)
 
@@ -176,6 +181,33 @@ def repeated_facades(base, motif, conf: WorldConfig, rng):
     base = base.copy()
     base[copies] = _unit(shared[motif[copies]] + conf.repeat_spread * own)
     return base
+
+
+def smooth_field(xyz, length, rng, features=256, chunk=65536):
+    """(N,) a zero-mean, unit-variance Gaussian field at the points, with a squared-exponential
+    correlation of length ``length`` m (random Fourier features: cov = exp(-d^2 / (2 length^2)))."""
+    omega = rng.normal(0.0, 1.0 / length, (3, features))
+    phase = rng.uniform(0.0, 2 * np.pi, features)
+    out = np.empty(len(xyz))
+    for lo in range(0, len(xyz), chunk):  # chunks keep the (points x features) product small
+        out[lo : lo + chunk] = np.cos(xyz[lo : lo + chunk] @ omega + phase).sum(axis=1)
+    return out * np.sqrt(2.0 / features)
+
+
+def patched_saliency(saliency, cls, field_, conf: WorldConfig):
+    """Each point's saliency with ``saliency_patch_share`` of its Gaussian copula taken from the
+    field: its class's Beta is kept, neighbours become alike."""
+    from scipy import special
+
+    share = conf.saliency_patch_share
+    out = saliency.copy()
+    for c, name in enumerate(CLASSES):
+        a, b = conf.saliency[name]
+        pick = cls == c
+        u = np.clip(special.betainc(a, b, saliency[pick] * a / (a + b)), 1e-12, 1 - 1e-12)
+        z = np.sqrt(1 - share) * special.ndtri(u) + np.sqrt(share) * field_[pick]
+        out[pick] = special.betaincinv(a, b, special.ndtr(z)) * (a + b) / a
+    return out
 
 
 def _saliency(cls, beta, rng):
