@@ -177,7 +177,10 @@ def coverage(run, slice_name, min_inliers=30):
     count = point_geometry(run / "graphs" / slice_name)[0]
     n_q = len(q["image_names"])
     head = ["selection", "kpts", "inliers kept per query", "queries keeping >= 5", "test queries per kept point",
-            "recall (0.25 m, 2°)", f"with >= {min_inliers} inliers"]  # fmt: skip
+            "their query sessions", "recall (0.25 m, 2°)", f"with >= {min_inliers} inliers"]  # fmt: skip
+    # a query's session is its name's first folder (session_NN/...): sharing across sessions is the
+    # saliency that map and queries share, sharing within one a session's neighbouring frames
+    session = np.unique([str(n).split("/")[0] for n in q["image_names"]], return_inverse=True)[1]
     lines = ["| " + " | ".join(head) + " |", "|---" * len(head) + "|"]
     for res in sorted((run / "evals" / slice_name).glob("*/results.json")):
         sel = run / "selections" / slice_name / f"{res.parent.name}.json"
@@ -189,7 +192,9 @@ def coverage(run, slice_name, min_inliers=30):
         r = json.loads(res.read_text())
         strict = evaluate.registered_recall(r["queries"], min_inliers)["0.25m_2deg"]
         row = [res.parent.name, f"{count[kept].sum() / count.sum():.2%}", f"{per_query.mean():.1f}"]
-        row += [f"{(per_query >= 5).mean():.2f}", f"{per_query.sum() / kept.sum():.2f}"]
+        shared = kept[q["point"]]
+        sessions = len(np.unique(np.c_[session[q["image"][shared]], q["point"][shared]], axis=0))
+        row += [f"{(per_query >= 5).mean():.2f}", f"{per_query.sum() / kept.sum():.2f}", f"{sessions / kept.sum():.2f}"]
         row += [f"{r['recall']['0.25m_2deg']:.3f}", f"{strict:.3f}"]
         lines.append("| " + " | ".join(row) + " |")
     return lines

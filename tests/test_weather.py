@@ -569,6 +569,11 @@ def test_calibrate_runs_the_three_baselines_on_a_world(tmp_path):
     row = next(r for r in analysis.stdout.splitlines() if r.startswith("| ilp-query-")).split(" | ")
     sel = sparsify.read_selection(run / "selections" / "slice0" / f"{row[0][2:]}.json").points
     assert float(row[4]) == pytest.approx(np.isin(q["point"], sel).sum() / len(sel), abs=0.006)
+    # ... and the query sessions among them: a point's inliers in one session count once
+    kept_in = np.isin(q["point"], sel)
+    session = np.array([str(n).split("/")[0] for n in q["image_names"]])[q["image"][kept_in]]
+    assert float(row[5]) == pytest.approx(len(set(zip(session, q["point"][kept_in]))) / len(sel), abs=0.006)
+    assert 0 < float(row[5]) <= float(row[4])
     # --recovered: every test query in one of the three groups; no more known inliers than inliers;
     # ILP(query)'s points are full-map inliers of its queries, and they match again
     rec = subprocess.run([sys.executable, str(ROOT / "experiments" / "analysis.py"), "--run", str(run),
