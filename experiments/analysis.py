@@ -15,14 +15,15 @@ share of the map's points, observations and test-query inliers (the test queries
 matches on the full map, ``queries_test.npz``); how many test-query inliers per kept keypoint the
 points with the most of them hold, against the map's mean, at given shares of the kpts (the
 ceiling on ILP(query)'s advantage over Random); per selection, the test-query inliers it keeps per
-query; and each selection's recall if a query registered only with at least ``--min-inliers``
-inliers (COLMAP's ``image_registrator`` defaults ask 30, ``kapture_pycolmap_localize.py`` none).
+query and per kept point (and the query sessions they come from); and each selection's recall if
+a query registered only with at least ``--min-inliers`` inliers (COLMAP's ``image_registrator``
+defaults ask 30, ``kapture_pycolmap_localize.py`` none).
 
 ``--recovered TAG`` localizes the test queries once more on selection TAG's sparse map (of a
 ``calibrate.py`` run's camera-1 map) and reports, for the queries it localizes within
 (0.25 m, 2°), those only within (5 m, 10°) and the others, their inliers and how many of them
-(same query, same point) were inliers on the full map: what a sparse map matches that the full
-map did not.
+(same query, same point) were inliers on the full map (what a sparse map matches that the full
+map did not), and how widely they spread in the image.
 
 ``--pairs EVERY`` measures two-view verification pair by pair on a ``calibrate.py`` run's camera-1
 map, for every EVERY-th test query: each retrieved pair's distance (true camera centres), its
@@ -171,7 +172,7 @@ def oracle(run, slice_name):
 def coverage(run, slice_name, min_inliers=30):
     """Markdown: per evaluated selection, its share of the kpts, the test-query inliers it keeps per
     query (mean; share of queries with >= 5) and per kept point (how many test queries share a
-    point), recall, and recall with ``min_inliers``."""
+    point, and from how many query sessions), recall, and recall with ``min_inliers``."""
     run = Path(run)
     m, q = baselines.test_query_inliers(run / "graphs" / slice_name)
     count = point_geometry(run / "graphs" / slice_name)[0]
