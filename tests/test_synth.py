@@ -361,12 +361,13 @@ FROZEN = {
     # again for weather.image_share and weather.point_spread at 0, which draw nothing (tests/test_weather.py),
     # and for street_margin, weather.keypoints and weather.distractor_look at 0, which build and draw as before.
     # 2026-12-25: again for camera_yaw_deg at 0, which turns no camera (the same draws, tests/test_weather.py),
-    # and for saliency_patch at 0, which draws nothing (tests/test_weather.py)
+    # and for saliency_patch at 0, which draws nothing (tests/test_weather.py); and for skyline_density at 0,
+    # which builds no far row and looks no farther than before (tests/test_weather.py)
     "version": 3,
-    "small": "2be388bb8c5f4d92b8dddd81a06647df38f58e512361b55b8d08ad08428f2976",
-    "tiny": "8f07fec883d07e791d4f6997218a63de20f71e273574208ba28ffdc1471a01ff",
-    "paper": "05c16d5f5a353d503220380e2fc151c03d84efdad76969ed888d6a05a7402f21",
-    "dense": "2239ff79922129c49828bee59929bae383580fe0845d0b03734f806b36e7d9da",  # world fixed 2026-12-18
+    "small": "3ce208188fe3d28d2ef96a6e289df71ea8dd1117faaacc65c59d889af61a3f04",
+    "tiny": "bd0f151f3d2670f71256ca30d2fc01b66afc7533c092575ab876477ee05ffa73",
+    "paper": "85ed4707d9843d9ed743ad4ff5c641a675fbd10420f00452bee016af86e86a1f",
+    "dense": "d1f9543c4adee9b461a53e5732bd49ce4598aadc1a954fd8a7ba7c1f974166d4",  # world fixed 2026-12-18
 }
 FROZEN_SLICES = {"small": 3, "tiny": 1, "paper": 1, "dense": 4}
 

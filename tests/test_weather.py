@@ -346,6 +346,41 @@ def test_cameras_turned_ahead_see_the_far_street():
     assert np.mean(depth[45.0] > 20) > 2 * np.mean(depth[0.0] > 20)
 
 
+def test_far_rows_are_hidden_below_the_near_roofs():
+    """skyline.hidden_by_buildings: a ray to a far point is blocked where it crosses a near facade
+    below its roof, and free above the roof or past the building's end."""
+    from dglmapsparse.synth.skyline import hidden_by_buildings
+
+    buildings = np.array([[0.0, 10.0, 12.0, 8.0], [10.0, 20.0, -12.0, 8.0]])
+    centre = np.array([5.0, 0.0, 1.6])
+    far = np.array([[5.0, 50.0, 10.0], [5.0, 50.0, 45.0], [30.0, 50.0, 10.0], [60.0, -50.0, 10.0], [5, -50, 10]])
+    # at |y| = 12 the first ray is 3.6 m up (roof 8 m), the second 12 m; the third crosses at x = 11,
+    # the fourth at x = 18.2 (the second building), the fifth at x = 5 (no building on that side)
+    assert hidden_by_buildings(buildings, centre, far).tolist() == [True, False, False, True, False]
+
+
+def test_far_rows_hold_the_longest_tracks_seen_from_far():
+    """skyline_density: far buildings on both sides, 40-80 m back, facades of every session; a
+    camera detects them beyond max_range and without the resolution falloff, so that each is
+    seen from more frames than a near facade point; at 0 there are none."""
+    street = {"street_length": 60.0, "street_margin": 30.0, "building_height": [3.0, 5.0]}  # low near roofs
+    conf, w = world(street)
+    rows = {"skyline_density": 3.0, "skyline_detect": conf.detect["facade"]}  # at a near facade's rate
+    far_conf, fw = world({**street, **rows})
+    assert w.far is None and np.array_equal(fw.xyz[: len(w.xyz)], w.xyz) and fw.far.sum() == len(fw.xyz) - len(w.xyz)
+    rows = fw.xyz[fw.far]
+    assert (np.abs(rows[:, 1]) >= 40).all() and (np.abs(rows[:, 1]) <= 80).all() and (rows[:, 1] > 0).any()
+    assert (fw.cls[fw.far] == synth.CLASSES.index("facade")).all() and fw.alive[fw.far].all()
+    tree, rng = cKDTree(fw.xyz), np.random.default_rng(3)
+    seen = np.concatenate([synth.detect(fw, tree, far_conf, x, R, 0, rng)[0]
+                           for x, R, _ in synth.session_cameras(far_conf, rng)])  # fmt: skip
+    depth = np.linalg.norm(fw.xyz[seen] - [30.0, 0.0, 1.6], axis=1)
+    assert fw.far[seen].any() and (depth[fw.far[seen]] > conf.max_range).any()
+    counts = np.bincount(seen, minlength=len(fw.xyz))
+    near = (fw.cls == synth.CLASSES.index("facade")) & ~fw.far & (counts > 0)
+    assert counts[fw.far & (counts > 0)].mean() > 1.5 * counts[near].mean()
+
+
 def test_a_world_from_before_a_knob_is_still_the_same_world(tmp_path):
     """A world.json written before a knob existed lacks its field; at the knob's neutral default it
     is the same world and is reused, and any other difference is still refused."""
@@ -355,6 +390,8 @@ def test_a_world_from_before_a_knob_is_still_the_same_world(tmp_path):
         del info["config"]["weather"][knob]
     del info["config"]["depth_noise"], info["config"]["street_margin"], info["config"]["camera_yaw_deg"]
     del info["config"]["saliency_patch"], info["config"]["saliency_patch_share"]
+    for knob in ("skyline_density", "skyline_setback", "skyline_height", "skyline_detect"):
+        del info["config"][knob]
     (tmp_path / "world.json").write_text(json.dumps(info))
     synth.check_same_world(tmp_path, "tiny", 3)
     with pytest.raises(InputError, match=r"differs from the one asked for \(config\)"):
@@ -379,6 +416,9 @@ def test_a_world_from_before_a_knob_is_still_the_same_world(tmp_path):
         ({"camera_yaw_deg": 90}, "camera_yaw_deg: 90; a camera turned ahead lies in [0, 90) degrees"),
         ({"saliency_patch": -1}, "saliency_patch: -1 m must be >= 0 and saliency_patch_share: 0 lie in [0, 1)"),
         ({"saliency_patch_share": 1}, "saliency_patch: 0 m must be >= 0 and saliency_patch_share: 1 lie in [0, 1)"),
+        ({"skyline_density": -1}, "skyline_density: -1 must be >= 0, skyline_setback (40, 80)"),
+        ({"skyline_setback": [80, 40]}, "skyline_setback (80, 40) and skyline_height (15, 45) increasing and > 0"),
+        ({"skyline_detect": 0}, "skyline_detect: 0 in (0, 1]"),
     ],
 )
 def test_bad_weather_is_one_line(tmp_path, values, message):

@@ -211,6 +211,14 @@ class WorldConfig:
     # from a few of them is less well conditioned; 0: every point's own, as version 3
     saliency_patch: float = 0.0
     saliency_patch_share: float = 0.0
+    # Far structure (version 4, synth/skyline.py): taller buildings skyline_setback m back, seen
+    # above the near roofs, skyline_density points a metre of street on each side; a detector finds
+    # their coarse corners at any distance (rate skyline_detect x saliency, no resolution falloff),
+    # so they hold the longest tracks and pose a camera coarsely; 0: none, as version 3
+    skyline_density: float = 0.0
+    skyline_setback: Tuple[float, float] = (40.0, 80.0)
+    skyline_height: Tuple[float, float] = (15.0, 45.0)
+    skyline_detect: float = 0.3
     distractor_ratio: float = 0.15  # unmatched keypoints per detected one
     seasons: Dict[str, Season] = field(default_factory=_seasons)
     appearance: Appearance = field(default_factory=Appearance)
@@ -318,6 +326,13 @@ def check(conf: WorldConfig, source) -> WorldConfig:
         raise InputError(
             source, f"saliency_patch: {conf.saliency_patch:g} m must be >= 0 and saliency_patch_share: "
             f"{conf.saliency_patch_share:g} lie in [0, 1)",
+        )  # fmt: skip
+    (near, far), (low, high) = conf.skyline_setback, conf.skyline_height
+    if conf.skyline_density < 0 or not 0 < near <= far or not 0 <= low <= high or not 0 < conf.skyline_detect <= 1:
+        raise InputError(
+            source, f"skyline_density: {conf.skyline_density:g} must be >= 0, skyline_setback ({near:g}, {far:g}) "
+            f"and skyline_height ({low:g}, {high:g}) increasing and > 0, skyline_detect: {conf.skyline_detect:g} "
+            "in (0, 1]",
         )  # fmt: skip
     if conf.view_scale_deg <= 0:
         raise InputError(source, "view_scale_deg must be > 0")

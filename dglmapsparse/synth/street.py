@@ -2,19 +2,20 @@
 and trunks, parked cars, ground) with their lifetimes, base descriptors and saliency, the
 sessions' camera paths, detection with occlusion by crowns, and per-observation descriptors
 (foliage's seasonal textures); and the query side's knobs of issue 36: each query session's
-weather (descriptor change, repeatability, saliency), view-dependent descriptors and repeated
-facade motifs (all neutral by default: they draw nothing then).
+weather (descriptor change, repeatability, saliency), view-dependent descriptors, repeated
+facade motifs and far structure (all neutral by default: they draw nothing then).
 
-May import: synth.presets.
+May import: synth.presets, synth.skyline.
 """
 
 import functools
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Optional, Tuple
 
 import numpy as np
 
 from .presets import CAR, CLASSES, DIM, FACADE, FOLIAGE, GROUND, POLE, Appearance, WorldConfig
+from .skyline import detection_range, hidden_by_buildings, skyline_points
 
 # ---------------------------------------------------------------------------------------------
 # the world
@@ -35,6 +36,8 @@ class World:
     # (N, 4) rows of view_table() that turn each point's descriptor with the viewing direction (view_change)
     view_words: Optional[np.ndarray] = None
     motif: Optional[np.ndarray] = None  # (N,) motif point of each repeated facade point, -1: none (facade_repeat)
+    far: Optional[np.ndarray] = None  # (N,) bool: a point of the far rows (skyline_density), None: none
+    buildings: Optional[np.ndarray] = None  # (B, 4) the near facades: x from, x to, y, height (skyline_density)
 
 
 def _unit(x):
@@ -64,7 +67,7 @@ def make_world(conf: WorldConfig, rng) -> World:
     seasons = tuple(conf.map_seasons) + tuple(conf.query_seasons)
     n_sessions = len(seasons)
     parts = []  # (xyz, cls, alive or None, own_crown)
-    crowns = []
+    crowns, buildings = [], []
     # the street goes on past the slice's ends (street_margin), where the cameras stop
     lo, hi = -conf.street_margin, conf.street_length + conf.street_margin
     for side in (1.0, -1.0):
@@ -77,6 +80,7 @@ def make_world(conf: WorldConfig, rng) -> World:
             n = rng.poisson(conf.facade_density * w * h)
             xs = rng.uniform(x0, min(x0 + w, hi), n)
             parts.append((np.c_[xs, np.full(n, y), rng.uniform(0, h, n)], FACADE, None, -1))
+            buildings.append((x0, min(x0 + w, hi), y, h))
             x0 += w
         for x in lo + _along(rng, hi - lo, conf.pole_spacing):
             n = rng.poisson(conf.pole_density * conf.pole_height)
@@ -152,7 +156,29 @@ def make_world(conf: WorldConfig, rng) -> World:
         if query_saliency is not None:
             query_saliency = (1 - mix) * saliency[:, None] + mix * redrawn
     crowns = np.array(crowns).reshape(-1, 4)
-    return World(xyz, cls, alive, base, crowns, own_crown, seasons, saliency, query_saliency, view_words, motif)
+    world = World(xyz, cls, alive, base, crowns, own_crown, seasons, saliency, query_saliency, view_words, motif)
+    if conf.skyline_density > 0:  # drawn after everything else, so that a world without it is as before
+        world = with_skyline(world, skyline_points(conf, lo, hi, rng), np.array(buildings), conf, rng)
+    return world
+
+
+def with_skyline(world, far_xyz, buildings, conf: WorldConfig, rng):
+    """The world with the far rows' points appended: facades in every session, with a facade's
+    descriptor, saliency, view words and weather, and no motif."""
+    n, cls, old = len(far_xyz), np.full(len(far_xyz), FACADE), len(world.xyz)
+    grow = dict(xyz=np.r_[world.xyz, far_xyz], cls=np.r_[world.cls, cls], own_crown=np.r_[world.own_crown, [-1] * n])
+    grow.update(alive=np.r_[world.alive, np.ones((n, world.alive.shape[1]), bool)], buildings=buildings.reshape(-1, 4))
+    grow.update(base=np.r_[world.base, base_descriptors(cls, conf.appearance, rng)], far=np.arange(old + n) >= old)
+    grow["saliency"] = np.r_[world.saliency, _saliency(cls, conf.saliency, rng)]
+    if world.query_saliency is not None:
+        redrawn = np.stack([_saliency(cls, conf.saliency, rng) for _ in conf.query_seasons], axis=1)
+        mix = conf.weather.saliency_change
+        grow["query_saliency"] = np.r_[world.query_saliency, (1 - mix) * grow["saliency"][old:, None] + mix * redrawn]
+    if world.view_words is not None:
+        grow["view_words"] = np.r_[world.view_words, rng.integers(0, N_VIEW_WORDS, (n, 4))]
+    if world.motif is not None:
+        grow["motif"] = np.r_[world.motif, np.full(n, -1)]
+    return replace(world, **grow)
 
 
 REPEAT_CELL = 0.3  # m: facade points this close to the same place of their period share a motif point
@@ -269,7 +295,7 @@ def _occluded_by_crowns(world, centre, idx, opacity, rng):
 def detect(world, tree, conf: WorldConfig, centre, R, session, rng):
     """World ids and pixel positions of the points this camera detects."""
     season = conf.seasons[world.seasons[session]]
-    idx = np.array(tree.query_ball_point(centre, conf.max_range), dtype=np.int64)
+    idx = np.array(tree.query_ball_point(centre, detection_range(conf)), dtype=np.int64)
     idx = idx[world.alive[idx, session]] if len(idx) else idx
     pc = (world.xyz[idx] - centre) @ R.T
     front = pc[:, 2] > 0.5
@@ -290,6 +316,12 @@ def detect(world, tree, conf: WorldConfig, centre, R, session, rng):
     # so the two cancel and how often a point is observed no longer grows with its distance.
     p = p * np.minimum(1.0, conf.resolution_depth / np.maximum(rng_dist, 1e-6))
     p = np.where(cls == GROUND, p * season.ground * (rng_dist < conf.ground_range), p)
+    if world.far is not None and world.far[idx].any():
+        # the far rows' coarse corners: no resolution falloff, and hidden behind the near roofs
+        far = np.flatnonzero(world.far[idx])
+        rep = conf.weather.repeatability[k] if k >= 0 and conf.weather.repeatability else 1.0
+        seen = ~hidden_by_buildings(world.buildings, centre, world.xyz[idx[far]])
+        p[far] = np.minimum(1.0, conf.skyline_detect * rep * saliency[far]) * seen
     keep = rng.random(len(idx)) < p
     keep[keep] &= ~_occluded_by_crowns(world, centre, idx[keep], season.crown_opacity, rng)
     uv = uv[keep] + rng.normal(0, conf.pixel_noise, (keep.sum(), 2))
