@@ -222,6 +222,10 @@ def compare(measured, paper):
         worst_cell=(ROWS[worst[0]], int(worst[1]), KEYS[worst[2]]),
         ordering=int(order.sum()),
         ratios={k: (float(m), float(p), float(m / p - 1)) for k, (m, p) in ratio.items()},
+        # how many of a row's coarse successes are also precise: the paper's ILP rows pose their few
+        # points coarsely at the smallest size (0.60-0.63), its Random precisely (0.78)
+        precise={r: (float(measured[r][0, 0] / measured[r][0, -1]), float(want[r][0, 0] / want[r][0, -1]))
+                 for r in ROWS},  # fmt: skip
         done=bool(np.mean(np.abs(err)) <= 0.05 and np.abs(err).max() <= 0.12 and order.all()
                   and all(abs(m / p - 1) <= 0.25 for m, p in ratio.values())),  # fmt: skip
     )
@@ -245,6 +249,8 @@ def summary_lines(fig):
         lines.append(
             f"{k} at the smallest size, (0.25 m, 2°): {m:.2f} (the paper: {p:.2f}; {rel:+.0%}, goal within 25 %)"
         )
+    shares = ", ".join(f"{r} {m:.2f} ({p:.2f})" for r, (m, p) in fig["precise"].items())
+    lines.append(f"share of the (5 m, 10°) successes within (0.25 m, 2°) at the smallest size (the paper's): {shares}")
     return lines + [f"all goals met: {'yes' if fig['done'] else 'no'}"]
 
 
