@@ -361,13 +361,13 @@ FROZEN = {
     # again for weather.image_share and weather.point_spread at 0, which draw nothing (tests/test_weather.py),
     # and for street_margin, weather.keypoints and weather.distractor_look at 0, which build and draw as before.
     # 2026-12-25: again for camera_yaw_deg at 0, which turns no camera (the same draws, tests/test_weather.py),
-    # and for saliency_patch at 0, which draws nothing (tests/test_weather.py); and for skyline_density at 0,
-    # which builds no far row and looks no farther than before (tests/test_weather.py)
+    # and for saliency_patch at 0, which draws nothing (tests/test_weather.py); and for skyline_density at 0
+    # (and its skyline_change), which builds no far row and looks no farther than before (tests/test_weather.py)
     "version": 3,
-    "small": "3ce208188fe3d28d2ef96a6e289df71ea8dd1117faaacc65c59d889af61a3f04",
-    "tiny": "bd0f151f3d2670f71256ca30d2fc01b66afc7533c092575ab876477ee05ffa73",
-    "paper": "85ed4707d9843d9ed743ad4ff5c641a675fbd10420f00452bee016af86e86a1f",
-    "dense": "d1f9543c4adee9b461a53e5732bd49ce4598aadc1a954fd8a7ba7c1f974166d4",  # world fixed 2026-12-18
+    "small": "86a561fd802434a80b55215d4f5f8e3442204b45b2c6e5c783a901f76f75098a",
+    "tiny": "524f00159e0f8fd58dfc6e6aef85d7971bef60e84bcc0197661b2bac003dedf1",
+    "paper": "7081490f26b3297306131c3397dd7ac1e68f7f133528488d5adbc32f911ed36a",
+    "dense": "04c76696eef5f1c4a128d380821a3d1a1aa504f79ae9653a85844fd20ec46754",  # world fixed 2026-12-18
 }
 FROZEN_SLICES = {"small": 3, "tiny": 1, "paper": 1, "dense": 4}
 

@@ -381,6 +381,19 @@ def test_far_rows_hold_the_longest_tracks_seen_from_far():
     assert counts[fw.far & (counts > 0)].mean() > 1.5 * counts[near].mean()
 
 
+def test_far_rows_change_with_the_sky():
+    """skyline_change: the far rows' change in a query session is that many times a facade's; the
+    near facades keep theirs."""
+    rows = {"street_length": 30.0, "skyline_density": 2.0, "weather": {"change": [0.5] * 6}}
+    conf, w = world(rows)
+    sky_conf, sky = world({**rows, "skyline_change": 2.5})
+    facade = (w.cls == synth.CLASSES.index("facade")) & ~w.far
+    for c, v, factor in ((conf, w, 1.0), (sky_conf, sky, 2.5)):
+        change = np.linalg.norm(synth.weather_change(v, c, 5, N_MAP + 1), axis=1)
+        assert change[v.far].mean() == pytest.approx(factor * change[facade].mean(), rel=0.05)
+        assert change[facade].mean() == pytest.approx(0.5 * c.weather.class_change["facade"], rel=0.05)
+
+
 def test_a_world_from_before_a_knob_is_still_the_same_world(tmp_path):
     """A world.json written before a knob existed lacks its field; at the knob's neutral default it
     is the same world and is reused, and any other difference is still refused."""
@@ -390,7 +403,7 @@ def test_a_world_from_before_a_knob_is_still_the_same_world(tmp_path):
         del info["config"]["weather"][knob]
     del info["config"]["depth_noise"], info["config"]["street_margin"], info["config"]["camera_yaw_deg"]
     del info["config"]["saliency_patch"], info["config"]["saliency_patch_share"]
-    for knob in ("skyline_density", "skyline_setback", "skyline_height", "skyline_detect"):
+    for knob in ("skyline_density", "skyline_setback", "skyline_height", "skyline_detect", "skyline_change"):
         del info["config"][knob]
     (tmp_path / "world.json").write_text(json.dumps(info))
     synth.check_same_world(tmp_path, "tiny", 3)
@@ -419,6 +432,7 @@ def test_a_world_from_before_a_knob_is_still_the_same_world(tmp_path):
         ({"skyline_density": -1}, "skyline_density: -1 must be >= 0, skyline_setback (40, 80)"),
         ({"skyline_setback": [80, 40]}, "skyline_setback (80, 40) and skyline_height (15, 45) increasing and > 0"),
         ({"skyline_detect": 0}, "skyline_detect: 0 in (0, 1]"),
+        ({"skyline_change": -1}, "skyline_change: -1 >= 0"),
     ],
 )
 def test_bad_weather_is_one_line(tmp_path, values, message):

@@ -219,6 +219,9 @@ class WorldConfig:
     skyline_setback: Tuple[float, float] = (40.0, 80.0)
     skyline_height: Tuple[float, float] = (15.0, 45.0)
     skyline_detect: float = 0.3
+    # the far rows' change in a query session, times a facade's: their corners stand against the
+    # sky, whose brightness the weather changes most (overcast, low sun, snow light)
+    skyline_change: float = 1.0
     distractor_ratio: float = 0.15  # unmatched keypoints per detected one
     seasons: Dict[str, Season] = field(default_factory=_seasons)
     appearance: Appearance = field(default_factory=Appearance)
@@ -328,11 +331,12 @@ def check(conf: WorldConfig, source) -> WorldConfig:
             f"{conf.saliency_patch_share:g} lie in [0, 1)",
         )  # fmt: skip
     (near, far), (low, high) = conf.skyline_setback, conf.skyline_height
-    if conf.skyline_density < 0 or not 0 < near <= far or not 0 <= low <= high or not 0 < conf.skyline_detect <= 1:
+    bad_rows = conf.skyline_density < 0 or not 0 < conf.skyline_detect <= 1 or conf.skyline_change < 0
+    if bad_rows or not 0 < near <= far or not 0 <= low <= high:
         raise InputError(
             source, f"skyline_density: {conf.skyline_density:g} must be >= 0, skyline_setback ({near:g}, {far:g}) "
             f"and skyline_height ({low:g}, {high:g}) increasing and > 0, skyline_detect: {conf.skyline_detect:g} "
-            "in (0, 1]",
+            f"in (0, 1], skyline_change: {conf.skyline_change:g} >= 0",
         )  # fmt: skip
     if conf.view_scale_deg <= 0:
         raise InputError(source, "view_scale_deg must be > 0")

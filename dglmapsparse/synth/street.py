@@ -163,8 +163,7 @@ def make_world(conf: WorldConfig, rng) -> World:
 
 
 def with_skyline(world, far_xyz, buildings, conf: WorldConfig, rng):
-    """The world with the far rows' points appended: facades in every session, with a facade's
-    descriptor, saliency, view words and weather, and no motif."""
+    """The world with the far rows' points appended: facades of every session, with no motif."""
     n, cls, old = len(far_xyz), np.full(len(far_xyz), FACADE), len(world.xyz)
     grow = dict(xyz=np.r_[world.xyz, far_xyz], cls=np.r_[world.cls, cls], own_crown=np.r_[world.own_crown, [-1] * n])
     grow.update(alive=np.r_[world.alive, np.ones((n, world.alive.shape[1]), bool)], buildings=buildings.reshape(-1, 4))
@@ -412,6 +411,8 @@ def _weather_scale(world, conf: WorldConfig, seed, session, ids):
     that a point's factor does not depend on which ids are asked for."""
     k = session - len(conf.map_seasons)
     scale = conf.weather.change[k] * np.array([conf.weather.class_change[c] for c in CLASSES])[world.cls[ids]]
+    if world.far is not None:  # the far rows' corners stand against a sky, which the weather changes most
+        scale = np.where(world.far[ids], scale * conf.skyline_change, scale)
     sigma = conf.weather.point_spread
     if sigma > 0:
         scale = scale * np.exp(sigma * _point_draws(seed, session, len(world.cls))[ids] - sigma**2)
