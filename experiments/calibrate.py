@@ -224,11 +224,15 @@ def compare(measured, paper):
         ratios={k: (float(m), float(p), float(m / p - 1)) for k, (m, p) in ratio.items()},
         # how many of a row's coarse successes are also precise: the paper's ILP rows pose their few
         # points coarsely at the smallest size (0.60-0.63), its Random precisely (0.78)
-        precise={r: (float(measured[r][0, 0] / measured[r][0, -1]), float(want[r][0, 0] / want[r][0, -1]))
+        precise={r: (_share(measured[r][0, 0], measured[r][0, -1]), _share(want[r][0, 0], want[r][0, -1]))
                  for r in ROWS},  # fmt: skip
         done=bool(np.mean(np.abs(err)) <= 0.05 and np.abs(err).max() <= 0.12 and order.all()
                   and all(abs(m / p - 1) <= 0.25 for m, p in ratio.values())),  # fmt: skip
     )
+
+
+def _share(part, whole):
+    return float(part / whole) if whole > 0 else float("nan")  # no success at all: no share
 
 
 def table(at, measured, paper):

@@ -464,6 +464,8 @@ def test_calibrate_table_compares_the_36_cells():
     assert fig["ratios"]["ilp-map/random"][0] == pytest.approx(0.15 / 0.07)
     assert fig["precise"]["ilp-map"] == pytest.approx((0.15 / 0.25, 0.15 / 0.25))  # the paper's coarse ILP poses
     assert "ilp-query 0.63 (0.63)" in calibrate.summary_lines(fig)[-2]
+    none = dict(cells, random=cells["random"] * 0)  # a row that localizes nothing has no share
+    assert np.isnan(calibrate.compare(none, paper)["precise"]["random"][0])
     higher = {row: v + 0.1 for row, v in cells.items()}
     fig = calibrate.compare(higher, paper)
     assert fig["worst"] == pytest.approx(0.1) and fig["mae"] == pytest.approx(0.1) and not fig["done"]
